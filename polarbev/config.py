@@ -1,0 +1,345 @@
+"""Typed configuration of PolarBEV and the paper's presets.
+
+Every number here comes from the method description (grids, image sizes, network widths).
+Configurations are frozen dataclasses; derive variants with :func:`dataclasses.replace` or
+the preset helpers at the bottom of this module.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field, replace
+from typing import Any, Literal
+
+GridKind = Literal["polar", "rectangular"]
+VisibilityMode = Literal["mask", "keep", "ignore"]
+
+CAMERA_NAMES: tuple[str, ...] = (
+    "CAM_FRONT_LEFT",
+    "CAM_FRONT",
+    "CAM_FRONT_RIGHT",
+    "CAM_BACK_LEFT",
+    "CAM_BACK",
+    "CAM_BACK_RIGHT",
+)
+"""The nuScenes camera order used everywhere in the package."""
+
+
+@dataclass(frozen=True)
+class BEVGridConfig:
+    """Cartesian BEV grid of the labels, losses, metrics and model outputs.
+
+    Cell (i, j) has its centre at ``(x_min + (i + 0.5) * resolution, y_min + (j + 0.5) *
+    resolution)`` metres in the BEV frame (x forward, y left); tensors are indexed
+    ``[..., x_index, y_index]``.
+    """
+
+    x_range: tuple[float, float] = (-50.0, 50.0)
+    y_range: tuple[float, float] = (-50.0, 50.0)
+    resolution: float = 0.5
+
+    def __post_init__(self) -> None:
+        for name, (low, high) in (("x_range", self.x_range), ("y_range", self.y_range)):
+            if not high > low:
+                raise ValueError(f"BEVGridConfig.{name} must be (low, high) with high > low, got {(low, high)}")
+        if not self.resolution > 0:
+            raise ValueError(f"BEVGridConfig.resolution must be > 0 metres, got {self.resolution}")
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """Grid size (X, Y) in cells."""
+        return (
+            round((self.x_range[1] - self.x_range[0]) / self.resolution),
+            round((self.y_range[1] - self.y_range[0]) / self.resolution),
+        )
+
+    @property
+    def half_diagonal(self) -> float:
+        """Largest distance (metres) from the ego origin to a corner of the grid."""
+        far_x = max(abs(self.x_range[0]), abs(self.x_range[1]))
+        far_y = max(abs(self.y_range[0]), abs(self.y_range[1]))
+        return math.hypot(far_x, far_y)
+
+
+@dataclass(frozen=True)
+class PolarGridConfig:
+    """The grid of the BEV queries.
+
+    ``kind="polar"``: ``num_angular`` bins over 360 degrees (the wrapping axis) by
+    ``num_radial`` bins over ``[0, max_radius]``; ``max_radius=None`` means the half-diagonal
+    of the Cartesian grid. ``kind="rectangular"`` is the paper's control: the queries sit on
+    the Cartesian grid itself (axis 0 = x, axis 1 = y, no wrap) and ``num_angular`` /
+    ``num_radial`` / ``max_radius`` are ignored.
+    """
+
+    kind: GridKind = "polar"
+    num_angular: int = 400
+    num_radial: int = 100
+    max_radius: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("polar", "rectangular"):
+            raise ValueError(f"PolarGridConfig.kind must be 'polar' or 'rectangular', got {self.kind!r}")
+        if self.num_angular < 1 or self.num_radial < 1:
+            raise ValueError(
+                f"PolarGridConfig needs num_angular >= 1 and num_radial >= 1, got {self.num_angular}, {self.num_radial}"
+            )
+        if self.max_radius is not None and not self.max_radius > 0:
+            raise ValueError(f"PolarGridConfig.max_radius must be > 0 metres or None, got {self.max_radius}")
+
+
+@dataclass(frozen=True)
+class ImageConfig:
+    """Network input images: resize of the raw camera image, then a crop of the top rows.
+
+    ``1600x900`` scaled by 0.3 is ``480x270``; cropping the top 46 rows leaves ``224x480``.
+    """
+
+    height: int = 224
+    width: int = 480
+    original_height: int = 900
+    original_width: int = 1600
+    mean: tuple[float, float, float] = (0.485, 0.456, 0.406)
+    std: tuple[float, float, float] = (0.229, 0.224, 0.225)
+
+    def __post_init__(self) -> None:
+        if self.height % 8 or self.width % 8 or self.height < 8 or self.width < 8:
+            raise ValueError(
+                f"ImageConfig height/width must be positive multiples of 8 (the encoder stride), "
+                f"got {self.height}x{self.width}"
+            )
+        if self.resized_height < self.height:
+            raise ValueError(
+                f"ImageConfig: the resized image ({self.resized_width}x{self.resized_height}) is shorter than the "
+                f"crop ({self.width}x{self.height})"
+            )
+
+    @property
+    def scale(self) -> float:
+        """Resize factor applied to the raw image (width-driven)."""
+        return self.width / self.original_width
+
+    @property
+    def resized_height(self) -> int:
+        return round(self.original_height * self.scale)
+
+    @property
+    def resized_width(self) -> int:
+        return self.width
+
+    @property
+    def crop_top(self) -> int:
+        """Rows removed at the top of the resized image."""
+        return self.resized_height - self.height
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Network widths, iterations and the ablation switches of the paper.
+
+    Attributes:
+        feature_channels: C, the channels of image features and BEV queries.
+        num_iterations: T, the number of height-update / sampling iterations.
+        num_cameras: cameras of the rig (the learned camera weights have one output each).
+        z_range: (Z_inf, Z_sup) metres, the range of the estimated surface.
+        z_hypothesis: the initial surface height (metres).
+        ring_conv: circular padding on the angular axis (False: zero padding, the ablation).
+        decomposed_embedding: PED, angle + radius queries (False: one embedding per cell).
+        learned_camera_weights: sigmoid camera weights (False: plain masked sum).
+        auxiliary_heads: a segmentation head after every iteration before the last.
+        pretrained_encoder: path to a local EfficientNet-B4 ImageNet state dict, or None.
+    """
+
+    feature_channels: int = 64
+    num_iterations: int = 2
+    num_cameras: int = 6
+    z_range: tuple[float, float] = (-10.0, 10.0)
+    z_hypothesis: float = 1.0
+    ring_conv: bool = True
+    decomposed_embedding: bool = True
+    learned_camera_weights: bool = True
+    auxiliary_heads: bool = False
+    pretrained_encoder: str | None = None
+    encoder_name: str = "efficientnet-b4"
+
+    def __post_init__(self) -> None:
+        if self.feature_channels < 1 or self.num_iterations < 1 or self.num_cameras < 1:
+            raise ValueError(
+                "ModelConfig needs feature_channels, num_iterations and num_cameras >= 1, got "
+                f"{self.feature_channels}, {self.num_iterations}, {self.num_cameras}"
+            )
+        low, high = self.z_range
+        if not (high > low and low < self.z_hypothesis < high):
+            raise ValueError(
+                f"ModelConfig needs z_range[0] < z_hypothesis < z_range[1], got {self.z_range}, {self.z_hypothesis}"
+            )
+
+
+@dataclass(frozen=True)
+class PolarBEVConfig:
+    """Everything that defines one PolarBEV model and its data."""
+
+    bev: BEVGridConfig = field(default_factory=BEVGridConfig)
+    grid: PolarGridConfig = field(default_factory=PolarGridConfig)
+    image: ImageConfig = field(default_factory=ImageConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+
+    @property
+    def max_radius(self) -> float:
+        """R_max in metres (the half-diagonal of the Cartesian grid unless set)."""
+        return self.grid.max_radius if self.grid.max_radius is not None else self.bev.half_diagonal
+
+    @property
+    def query_shape(self) -> tuple[int, int]:
+        """Shape of the query map: (D_ang, D_rad) for polar, (X, Y) for rectangular."""
+        if self.grid.kind == "rectangular":
+            return self.bev.shape
+        return (self.grid.num_angular, self.grid.num_radial)
+
+    @property
+    def wraps(self) -> bool:
+        """Whether axis 0 of the query map is circular (polar grid with ring convolutions)."""
+        return self.grid.kind == "polar" and self.model.ring_conv
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> PolarBEVConfig:
+        """Inverse of :meth:`to_dict`; unknown keys raise a ``ValueError`` naming them."""
+        parts = {"bev": BEVGridConfig, "grid": PolarGridConfig, "image": ImageConfig, "model": ModelConfig}
+        unknown = set(data) - set(parts)
+        if unknown:
+            raise ValueError(f"unknown PolarBEVConfig sections {sorted(unknown)}; expected {sorted(parts)}")
+        built = {}
+        for name, part in parts.items():
+            values = dict(data.get(name, {}))
+            allowed = set(part.__dataclass_fields__)
+            extra = set(values) - allowed
+            if extra:
+                raise ValueError(f"unknown {part.__name__} fields {sorted(extra)}; expected a subset of {sorted(allowed)}")
+            values = {key: tuple(value) if isinstance(value, list) else value for key, value in values.items()}
+            built[name] = part(**values)
+        return cls(**built)
+
+
+# ---------------------------------------------------------------------------------------
+# Presets
+# ---------------------------------------------------------------------------------------
+
+SETTING1 = BEVGridConfig(x_range=(-50.0, 50.0), y_range=(-25.0, 25.0), resolution=0.25)
+"""Cartesian setting 1 ("PON"): 100 m x 50 m at 0.25 m, 400 x 200 cells."""
+
+SETTING2 = BEVGridConfig(x_range=(-50.0, 50.0), y_range=(-50.0, 50.0), resolution=0.5)
+"""Cartesian setting 2 ("LSS"): 100 m x 100 m at 0.5 m, 200 x 200 cells (the default)."""
+
+IMAGE_224x480 = ImageConfig(height=224, width=480)
+IMAGE_448x960 = ImageConfig(height=448, width=960)
+
+
+def setting1(config: PolarBEVConfig | None = None) -> PolarBEVConfig:
+    """``config`` (default: the default model) on Cartesian setting 1."""
+    return replace(config or PolarBEVConfig(), bev=SETTING1)
+
+
+def setting2(config: PolarBEVConfig | None = None) -> PolarBEVConfig:
+    """``config`` (default: the default model) on Cartesian setting 2."""
+    return replace(config or PolarBEVConfig(), bev=SETTING2)
+
+
+def fast_224x480(config: PolarBEVConfig | None = None) -> PolarBEVConfig:
+    """The fast input size, 224 x 480 (the paper's speed tables)."""
+    return replace(config or PolarBEVConfig(), image=IMAGE_224x480)
+
+
+def large_448x960(config: PolarBEVConfig | None = None) -> PolarBEVConfig:
+    """The large input size, 448 x 960."""
+    return replace(config or PolarBEVConfig(), image=IMAGE_448x960)
+
+
+def with_polar_grid(
+    config: PolarBEVConfig | None = None,
+    num_angular: int = 400,
+    num_radial: int = 100,
+    max_radius: float | None = None,
+) -> PolarBEVConfig:
+    """The polar grid (D_ang, D_rad, R_max) ablation."""
+    config = config or PolarBEVConfig()
+    return replace(config, grid=PolarGridConfig("polar", num_angular, num_radial, max_radius))
+
+
+def with_iterations(config: PolarBEVConfig | None = None, num_iterations: int = 2) -> PolarBEVConfig:
+    """The number of height iterations T (the paper uses 1, 2, 3, 6)."""
+    config = config or PolarBEVConfig()
+    return replace(config, model=replace(config.model, num_iterations=num_iterations))
+
+
+def with_model(config: PolarBEVConfig | None = None, **switches: Any) -> PolarBEVConfig:
+    """Any :class:`ModelConfig` field, e.g. ``with_model(ring_conv=False)``."""
+    config = config or PolarBEVConfig()
+    return replace(config, model=replace(config.model, **switches))
+
+
+def rectangular_grid(config: PolarBEVConfig | None = None) -> PolarBEVConfig:
+    """Control ablation: queries on the Cartesian grid instead of the polar one."""
+    config = config or PolarBEVConfig()
+    return replace(config, grid=replace(config.grid, kind="rectangular"))
+
+
+def zero_padding(config: PolarBEVConfig | None = None) -> PolarBEVConfig:
+    """Ablation: zero padding along the angular axis instead of ring convolutions."""
+    return with_model(config, ring_conv=False)
+
+
+def per_cell_embedding(config: PolarBEVConfig | None = None) -> PolarBEVConfig:
+    """Ablation: one learned embedding per cell instead of PED."""
+    return with_model(config, decomposed_embedding=False)
+
+
+def masked_sum(config: PolarBEVConfig | None = None) -> PolarBEVConfig:
+    """Ablation: plain masked sum over cameras instead of learned camera weights."""
+    return with_model(config, learned_camera_weights=False)
+
+
+def auxiliary_heads(config: PolarBEVConfig | None = None, enabled: bool = True) -> PolarBEVConfig:
+    """Auxiliary segmentation heads after every iteration but the last."""
+    return with_model(config, auxiliary_heads=enabled)
+
+
+def tiny(config: PolarBEVConfig | None = None) -> PolarBEVConfig:
+    """A small model for CPU checks and the demo: 64x128 inputs, 32-channel features,
+    a 64 x 24 polar grid on a 40 m x 40 m area at 0.5 m (80 x 80 cells), T = 2.
+
+    It keeps every part of the architecture; only sizes shrink.
+    """
+    config = config or PolarBEVConfig()
+    return replace(
+        config,
+        bev=BEVGridConfig(x_range=(-20.0, 20.0), y_range=(-20.0, 20.0), resolution=0.5),
+        grid=PolarGridConfig("polar", num_angular=64, num_radial=24),
+        image=ImageConfig(height=64, width=128),
+        model=replace(config.model, feature_channels=32),
+    )
+
+
+PRESETS = {
+    "default": PolarBEVConfig,
+    "setting1": setting1,
+    "setting2": setting2,
+    "fast_224x480": fast_224x480,
+    "large_448x960": large_448x960,
+    "rectangular": rectangular_grid,
+    "zero_padding": zero_padding,
+    "per_cell_embedding": per_cell_embedding,
+    "masked_sum": masked_sum,
+    "auxiliary_heads": auxiliary_heads,
+    "tiny": tiny,
+}
+"""Named presets; each builds a :class:`PolarBEVConfig` when called with no arguments."""
+
+
+def preset(name: str) -> PolarBEVConfig:
+    """The named preset; ``KeyError`` lists the valid names."""
+    if name not in PRESETS:
+        raise KeyError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}")
+    return PRESETS[name]()

@@ -1,0 +1,69 @@
+"""Grid geometry: where the query cells are, and how the Cartesian grid reads the polar one.
+
+Conventions (BEV frame, metres): x forward, y left, z up. Polar bin centres are
+``rho_r = (r + 0.5) * R_max / D_rad`` and ``phi_a = -pi + (a + 0.5) * 2 pi / D_ang`` with
+``phi = atan2(y, x)``. Flattened cell index ``p = a * D_rad + r`` (row-major over the
+(D_ang, D_rad) map), so a (B, P, C) tensor reshapes to (B, D_ang, D_rad, C).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from polarbev.config import BEVGridConfig, PolarBEVConfig
+
+
+def cartesian_cell_centres(bev: BEVGridConfig, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """Centres of the Cartesian cells, shape (X, Y, 2) as (x, y) metres."""
+    num_x, num_y = bev.shape
+    xs = bev.x_range[0] + (torch.arange(num_x, dtype=torch.float64) + 0.5) * bev.resolution
+    ys = bev.y_range[0] + (torch.arange(num_y, dtype=torch.float64) + 0.5) * bev.resolution
+    grid_x, grid_y = torch.meshgrid(xs, ys, indexing="ij")
+    return torch.stack([grid_x, grid_y], dim=-1).to(dtype)
+
+
+def polar_bin_centres(
+    num_angular: int, num_radial: int, max_radius: float, dtype: torch.dtype = torch.float32
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Angles (D_ang,) in radians and radii (D_rad,) in metres of the polar bin centres."""
+    angles = -math.pi + (torch.arange(num_angular, dtype=torch.float64) + 0.5) * (2 * math.pi / num_angular)
+    radii = (torch.arange(num_radial, dtype=torch.float64) + 0.5) * (max_radius / num_radial)
+    return angles.to(dtype), radii.to(dtype)
+
+
+def polar_cell_centres(
+    num_angular: int, num_radial: int, max_radius: float, dtype: torch.dtype = torch.float32
+) -> torch.Tensor:
+    """Centres of the polar cells in the BEV plane, shape (D_ang * D_rad, 2) as (x, y) metres."""
+    angles, radii = polar_bin_centres(num_angular, num_radial, max_radius, torch.float64)
+    x = radii[None, :] * torch.cos(angles)[:, None]
+    y = radii[None, :] * torch.sin(angles)[:, None]
+    return torch.stack([x, y], dim=-1).reshape(-1, 2).to(dtype)
+
+
+def query_cell_centres(config: PolarBEVConfig, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """The (x, y) metres of every query cell, shape (P, 2), P = prod(config.query_shape)."""
+    if config.grid.kind == "rectangular":
+        return cartesian_cell_centres(config.bev, dtype).reshape(-1, 2)
+    return polar_cell_centres(config.grid.num_angular, config.grid.num_radial, config.max_radius, dtype)
+
+
+def cartesian_to_polar_indices(
+    bev: BEVGridConfig, num_angular: int, num_radial: int, max_radius: float, dtype: torch.dtype = torch.float32
+) -> torch.Tensor:
+    """Fractional polar indices of every Cartesian cell centre, shape (X, Y, 2).
+
+    Channel 0 is the angular index ``(phi + pi) / (2 pi) * D_ang - 0.5`` (in [-0.5, D_ang - 0.5),
+    read modulo D_ang), channel 1 the radial index ``rho / R_max * D_rad - 0.5``. Integer values
+    land exactly on bin centres; this is the ``sample_indices`` argument of
+    :func:`polarbev.ops.polar_to_cartesian`.
+    """
+    centres = cartesian_cell_centres(bev, torch.float64)
+    rho = torch.linalg.vector_norm(centres, dim=-1)
+    phi = torch.atan2(centres[..., 1], centres[..., 0])
+    angular = (phi + math.pi) / (2 * math.pi) * num_angular - 0.5
+    radial = rho / max_radius * num_radial - 0.5
+    return torch.stack([angular, radial], dim=-1).to(dtype)
+

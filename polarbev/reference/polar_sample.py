@@ -1,0 +1,93 @@
+"""Pure-torch reference of ``polar_sample``: multi-view projection, bilinear sampling,
+visibility mask and the weighted sum over cameras.
+
+Readable and differentiable (features, heights and camera weights all get gradients);
+it materialises a (B, N, P, C) intermediate, which the fused kernel avoids.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+MIN_DEPTH = 1e-5
+"""Points at depth <= MIN_DEPTH (metres along the optical axis) are invisible."""
+
+
+def project_points(
+    lidar2img: torch.Tensor, cells: torch.Tensor, heights: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Project the 3-D cell points into every camera.
+
+    Args:
+        lidar2img: (B, N, 4, 4) BEV-frame point -> (u*d, v*d, d, 1) in input pixels.
+        cells: (P, 2) cell (x, y) in metres.
+        heights: (B, P) cell z in metres.
+
+    Returns:
+        u, v: (B, N, P) pixel coordinates (meaningless where ``depth <= MIN_DEPTH``).
+        depth: (B, N, P) depth d in metres.
+    """
+    batch, num_points = heights.shape
+    xy = cells.to(heights.dtype).unsqueeze(0).expand(batch, num_points, 2)
+    ones = torch.ones_like(heights).unsqueeze(-1)
+    points = torch.cat([xy, heights.unsqueeze(-1), ones], dim=-1)  # (B, P, 4)
+    projected = torch.einsum("bnij,bpj->bnpi", lidar2img[:, :, :3, :].to(heights.dtype), points)
+    depth = projected[..., 2]
+    safe_depth = torch.where(depth > MIN_DEPTH, depth, torch.ones_like(depth))
+    return projected[..., 0] / safe_depth, projected[..., 1] / safe_depth, depth
+
+
+def visibility_mask(
+    u: torch.Tensor, v: torch.Tensor, depth: torch.Tensor, image_size: tuple[int, int]
+) -> torch.Tensor:
+    """(B, N, P) bool: in front of the camera and strictly inside the image."""
+    height, width = image_size
+    return (depth > MIN_DEPTH) & (u > 0) & (u < width) & (v > 0) & (v < height)
+
+
+def polar_sample(
+    features: torch.Tensor,
+    lidar2img: torch.Tensor,
+    cells: torch.Tensor,
+    heights: torch.Tensor,
+    camera_weights: torch.Tensor | None = None,
+    *,
+    image_size: tuple[int, int],
+) -> torch.Tensor:
+    """Sample every camera's features at the projection of every cell and sum over cameras.
+
+    ``out[b, p] = sum_n w[b, p, n] * mask[b, n, p] * bilinear(features[b, n], u / s_x - 0.5,
+    v / s_y - 0.5)`` with ``s_x = W / Wf`` and ``s_y = H / Hf`` (the feature stride), zeros
+    outside the feature map.
+
+    Args:
+        features: (B, N, Hf, Wf, C) channels-last image features.
+        lidar2img: (B, N, 4, 4) projection of BEV-frame points into input pixels.
+        cells: (P, 2) cell (x, y) metres.
+        heights: (B, P) cell z metres.
+        camera_weights: (B, P, N) per-camera weights, or None for a plain masked sum.
+        image_size: (H, W) of the network input in pixels.
+
+    Returns:
+        (B, P, C) fused features, in the dtype of ``features``.
+    """
+    batch, cameras, feat_h, feat_w, channels = features.shape
+    height, width = image_size
+    compute_dtype = torch.promote_types(features.dtype, torch.float32)
+    u, v, depth = project_points(lidar2img.to(compute_dtype), cells, heights.to(compute_dtype))
+    mask = visibility_mask(u, v, depth, image_size)
+    # grid_sample with align_corners=False maps normalised -1..1 onto pixel edges, so
+    # normalised = 2 * u / W - 1 is exactly the feature coordinate u / s_x - 0.5.
+    outside = torch.full_like(u, -2.0)
+    grid = torch.stack(
+        [torch.where(mask, 2 * u / width - 1, outside), torch.where(mask, 2 * v / height - 1, outside)], dim=-1
+    )
+    maps = features.to(compute_dtype).permute(0, 1, 4, 2, 3).reshape(batch * cameras, channels, feat_h, feat_w)
+    sampled = F.grid_sample(
+        maps, grid.reshape(batch * cameras, 1, -1, 2), mode="bilinear", padding_mode="zeros", align_corners=False
+    ).reshape(batch, cameras, channels, -1)
+    weight = mask.to(compute_dtype)
+    if camera_weights is not None:
+        weight = weight * camera_weights.to(compute_dtype).permute(0, 2, 1)
+    return torch.einsum("bncp,bnp->bpc", sampled, weight).to(features.dtype)
