@@ -1,0 +1,116 @@
+"""Image encoder: EfficientNet-B4 cut at stride 16, fused to a stride-8, C-channel map."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from efficientnet_pytorch import EfficientNet
+from torch import nn
+
+LOGGER = logging.getLogger(__name__)
+
+LAST_BLOCK = 21
+"""Index of the last EfficientNet-B4 block kept (end of the 160-channel, stride-16 stage)."""
+
+_DROPPED_PREFIXES = ("_conv_head.", "_bn1.", "_fc.", "_avg_pooling.", "_dropout.")
+
+
+class ConvBNReLU(nn.Sequential):
+    """3x3 conv (no bias) -> BatchNorm -> ReLU, 'same' padding."""
+
+    def __init__(self, in_channels: int, out_channels: int) -> None:
+        super().__init__(
+            nn.Conv2d(in_channels, out_channels, 3, padding=1, bias=False),
+            nn.BatchNorm2d(out_channels),
+            nn.ReLU(inplace=True),
+        )
+
+
+class ImageEncoder(nn.Module):
+    """EfficientNet-B4 blocks 0..21; the stride-16 map is upsampled x2, concatenated with the
+    stride-8 map, fused by two 3x3 conv-BN-ReLU layers and projected to ``out_channels``.
+
+    Input (B, 3, H, W) normalised images; output (B, out_channels, H/8, W/8).
+    """
+
+    def __init__(self, out_channels: int = 64, pretrained: str | None = None, name: str = "efficientnet-b4") -> None:
+        super().__init__()
+        backbone = EfficientNet.from_name(name)
+        backbone.set_swish(memory_efficient=False)  # plain x*sigmoid(x): traceable and exportable
+        self.total_blocks = len(backbone._blocks)
+        self.drop_connect_rate = backbone._global_params.drop_connect_rate or 0.0
+        self.stem = nn.Sequential(backbone._conv_stem, backbone._bn0, backbone._swish)
+        self.blocks = nn.ModuleList(list(backbone._blocks)[: LAST_BLOCK + 1])
+        stride8_channels, stride16_channels = self._endpoint_channels()
+        self.fuse = nn.Sequential(
+            ConvBNReLU(stride8_channels + stride16_channels, 128),
+            ConvBNReLU(128, 128),
+            nn.Conv2d(128, out_channels, 1),
+        )
+        if pretrained is not None:
+            self.load_backbone(pretrained)
+        else:
+            LOGGER.warning("no pretrained encoder weights given: the EfficientNet backbone starts from random init")
+
+    def _endpoint_channels(self) -> tuple[int, int]:
+        """Output channels of the last stride-8 block and of the last kept block."""
+        strides = [block._block_args.stride for block in self.blocks]
+        reductions = 1  # the stem has stride 2
+        stride8_channels = 0
+        for block, stride in zip(self.blocks, strides, strict=True):
+            stride_value = stride[0] if isinstance(stride, (list, tuple)) else stride
+            reductions += stride_value == 2
+            if reductions == 3:
+                stride8_channels = block._block_args.output_filters
+        return stride8_channels, self.blocks[-1]._block_args.output_filters
+
+    def load_backbone(self, path: str | Path) -> None:
+        """Load ImageNet weights of the full EfficientNet (its own key names) from a local file.
+
+        Keys of the removed head and of blocks past :data:`LAST_BLOCK` are ignored; a missing key
+        of a kept layer raises ``ValueError``.
+        """
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"pretrained encoder weights not found: {path} (expected an EfficientNet state dict)")
+        try:
+            state = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as error:  # noqa: BLE001 - re-raised with the path named
+            raise ValueError(f"cannot read pretrained encoder weights {path}: {error}") from error
+        if not isinstance(state, dict):
+            raise ValueError(f"{path} holds a {type(state).__name__}, expected an EfficientNet state dict")
+        renamed = {}
+        for key, value in state.items():
+            if key.startswith(_DROPPED_PREFIXES):
+                continue
+            if key.startswith("_blocks."):
+                index = int(key.split(".")[1])
+                if index > LAST_BLOCK:
+                    continue
+                renamed["blocks." + key[len("_blocks.") :]] = value
+            elif key.startswith("_conv_stem."):
+                renamed["stem.0." + key[len("_conv_stem.") :]] = value
+            elif key.startswith("_bn0."):
+                renamed["stem.1." + key[len("_bn0.") :]] = value
+        own = {key for key in self.state_dict() if not key.startswith("fuse.")}
+        missing = sorted(own - set(renamed))
+        if missing:
+            raise ValueError(f"{path} lacks {len(missing)} backbone weights, e.g. {missing[:3]}")
+        self.load_state_dict(renamed, strict=False)
+        LOGGER.info("loaded pretrained encoder weights from %s", path)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        x = self.stem(images)
+        stride8 = x
+        for index, block in enumerate(self.blocks):
+            previous = x
+            rate = self.drop_connect_rate * index / self.total_blocks if self.training else None
+            x = block(x, drop_connect_rate=rate)
+            if x.shape[-1] < previous.shape[-1]:
+                stride8 = previous  # the last map before a resolution drop
+        # After the loop, `stride8` holds the map before the last drop (stride 8) and x is stride 16.
+        upsampled = F.interpolate(x, size=stride8.shape[-2:], mode="bilinear", align_corners=False)
+        return self.fuse(torch.cat([stride8, upsampled], dim=1))

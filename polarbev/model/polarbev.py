@@ -1,0 +1,100 @@
+"""The PolarBEV network: images + calibration in, Cartesian BEV maps out."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from polarbev import ops
+from polarbev.config import PolarBEVConfig
+from polarbev.geometry import cartesian_to_polar_indices, query_cell_centres
+from polarbev.model.bev_encoder import BEVEncoderDecoder, Head, Heads
+from polarbev.model.image_encoder import ImageEncoder
+from polarbev.model.queries import GridQueries
+from polarbev.model.surface import SamplingIteration, SurfaceInit
+from polarbev.model.validation import check_inputs
+
+
+class PolarBEV(nn.Module):
+    """PolarBEV as a drop-in ``nn.Module``.
+
+    ``PolarBEV()`` is the paper's speed-table model: Cartesian setting 2, 224x480 input, T = 2,
+    a 400 x 100 polar grid, about 7.4 M parameters.
+
+    Forward: ``images`` (B, N, 3, H, W) ImageNet-normalised, ``lidar2img`` (B, N, 4, 4) mapping a
+    BEV-frame point (metres, x forward, y left, z up) to (u*d, v*d, d, 1) in input pixels.
+    Returns a dict:
+
+    - ``segmentation`` (B, 2, X, Y) logits (background, vehicle) on the Cartesian grid;
+    - ``offset`` (B, 2, X, Y) instance-centre offsets in Cartesian cells;
+    - ``centerness`` (B, 1, X, Y) in [0, 1];
+    - ``aux_segmentation`` list of (B, 2, X, Y) logits after iterations 1..T-1 (empty unless
+      ``config.model.auxiliary_heads``);
+    - ``polar`` dict of the same three maps on the query grid, (B, *, A, R);
+    - ``heights`` (B, T, A, R) metres: the surface each iteration sampled at.
+    """
+
+    def __init__(self, config: PolarBEVConfig | None = None) -> None:
+        super().__init__()
+        self.config = config = config or PolarBEVConfig()
+        model = config.model
+        channels = model.feature_channels
+        self.grid_shape = config.query_shape
+        circular = config.wraps
+        self.image_encoder = ImageEncoder(channels, model.pretrained_encoder, model.encoder_name)
+        self.queries = GridQueries(self.grid_shape, channels, model.decomposed_embedding)
+        self.surface = SurfaceInit(channels, model.z_range, model.z_hypothesis)
+        self.iterations = nn.ModuleList(
+            SamplingIteration(channels, model.num_cameras, self.grid_shape, circular, model.learned_camera_weights)
+            for _ in range(model.num_iterations)
+        )
+        self.auxiliary_heads = nn.ModuleList(
+            Head(channels, 2, circular) for _ in range(model.num_iterations - 1 if model.auxiliary_heads else 0)
+        )
+        self.bev_encoder = BEVEncoderDecoder(channels, circular)
+        self.heads = Heads(channels, circular)
+        self.register_buffer("cells", query_cell_centres(config), persistent=False)
+        if config.grid.kind == "polar":
+            indices = cartesian_to_polar_indices(
+                config.bev, config.grid.num_angular, config.grid.num_radial, config.max_radius
+            )
+            self.register_buffer("cartesian_indices", indices, persistent=False)
+        else:
+            self.cartesian_indices = None
+
+    def to_cartesian(self, grid_map: torch.Tensor) -> torch.Tensor:
+        """(B, C, A, R) query-grid map -> (B, C, X, Y) Cartesian map (identity on the rectangular grid)."""
+        if self.cartesian_indices is None:
+            return grid_map
+        return ops.polar_to_cartesian(grid_map, self.cartesian_indices)
+
+    def encode_images(self, images: torch.Tensor) -> torch.Tensor:
+        """(B, N, 3, H, W) -> (B, N, H/8, W/8, C) channels-last features."""
+        batch, cameras = images.shape[:2]
+        features = self.image_encoder(images.flatten(0, 1))
+        return features.permute(0, 2, 3, 1).reshape(batch, cameras, *features.shape[-2:], features.shape[1])
+
+    def forward(self, images: torch.Tensor, lidar2img: torch.Tensor) -> dict[str, object]:
+        check_inputs(images, lidar2img, self.config)
+        batch = images.shape[0]
+        image_size = (self.config.image.height, self.config.image.width)
+        z_range = self.config.model.z_range
+        features = self.encode_images(images).contiguous()
+        positional, content_cells = self.queries()
+        content = content_cells.t().reshape(1, -1, *self.grid_shape).expand(batch, -1, -1, -1)
+        height_logit = self.surface(positional).float().unsqueeze(0).expand(batch, -1)
+        heights = []
+        auxiliary = []
+        for index, iteration in enumerate(self.iterations):
+            content, height_logit, sampled_at = iteration(
+                features, lidar2img, self.cells, positional, content, height_logit, z_range, image_size
+            )
+            heights.append(sampled_at.reshape(batch, *self.grid_shape))
+            if index < len(self.auxiliary_heads):
+                auxiliary.append(self.to_cartesian(self.auxiliary_heads[index](content)))
+        polar = self.heads(self.bev_encoder(content))
+        outputs: dict[str, object] = {name: self.to_cartesian(value) for name, value in polar.items()}
+        outputs["aux_segmentation"] = auxiliary
+        outputs["polar"] = polar
+        outputs["heights"] = torch.stack(heights, dim=1)
+        return outputs

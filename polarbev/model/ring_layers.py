@@ -1,0 +1,121 @@
+"""Layers over a (B, C, A, R) query map whose axis A may wrap (the polar angle).
+
+Every spatial convolution goes through :func:`polarbev.ops.ring_conv2d`, so the same module
+is a ring convolution on the polar grid and a zero-padded one on the rectangular control.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from polarbev import ops
+
+
+class RingConv2d(nn.Conv2d):
+    """``nn.Conv2d`` with 'same' padding, circular along dim -2 when ``circular``.
+
+    Input (B, C_in, A, R); output (B, C_out, ceil(A / stride), ceil(R / stride)). Parameters
+    and their initialisation are those of ``nn.Conv2d``; the padding is done by the op.
+    """
+
+    def __init__(
+        self,
+        in_channels: int,
+        out_channels: int,
+        kernel_size: int,
+        stride: int = 1,
+        bias: bool = True,
+        circular: bool = True,
+    ) -> None:
+        super().__init__(in_channels, out_channels, kernel_size, stride=stride, bias=bias)
+        self.circular = circular
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return ops.ring_conv2d(x, self.weight, self.bias, stride=self.stride[0], circular=self.circular)
+
+    def extra_repr(self) -> str:
+        return super().extra_repr() + f", circular={self.circular}"
+
+
+class RingConvBNReLU(nn.Sequential):
+    """Ring 3x3 conv (no bias) -> BatchNorm -> ReLU."""
+
+    def __init__(self, in_channels: int, out_channels: int, circular: bool) -> None:
+        super().__init__(
+            RingConv2d(in_channels, out_channels, 3, bias=False, circular=circular),
+            nn.BatchNorm2d(out_channels),
+            nn.ReLU(inplace=True),
+        )
+
+
+class RingBasicBlock(nn.Module):
+    """ResNet basic block with ring convolutions; the second BN starts at zero (identity block)."""
+
+    def __init__(self, in_channels: int, out_channels: int, stride: int, circular: bool) -> None:
+        super().__init__()
+        self.conv1 = RingConv2d(in_channels, out_channels, 3, stride=stride, bias=False, circular=circular)
+        self.bn1 = nn.BatchNorm2d(out_channels)
+        self.conv2 = RingConv2d(out_channels, out_channels, 3, bias=False, circular=circular)
+        self.bn2 = nn.BatchNorm2d(out_channels)
+        nn.init.zeros_(self.bn2.weight)
+        self.downsample: nn.Module = nn.Identity()
+        if stride != 1 or in_channels != out_channels:
+            self.downsample = nn.Sequential(
+                nn.Conv2d(in_channels, out_channels, 1, stride=stride, bias=False), nn.BatchNorm2d(out_channels)
+            )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        out = torch.relu(self.bn1(self.conv1(x)))
+        out = self.bn2(self.conv2(out))
+        return torch.relu(out + self.downsample(x))
+
+
+def linear_resize_taps(
+    in_size: int, out_size: int, wrap: bool, device: torch.device
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Taps (i0, i1) and weight of i1 for 1-D linear resizing with half-pixel centres.
+
+    Output index j reads source coordinate ``(j + 0.5) * in / out - 0.5``; with ``wrap`` the
+    source is circular, otherwise the coordinate is clamped to [0, in - 1] (as
+    ``F.interpolate(mode='bilinear', align_corners=False)`` does).
+    """
+    coord = (torch.arange(out_size, device=device, dtype=torch.float32) + 0.5) * (in_size / out_size) - 0.5
+    if not wrap:
+        coord = coord.clamp(0, in_size - 1)
+    floor = torch.floor(coord)
+    weight = coord - floor
+    if wrap:
+        i0 = torch.remainder(floor.long(), in_size)
+        return i0, torch.remainder(i0 + 1, in_size), weight
+    i0 = floor.long()
+    return i0, (i0 + 1).clamp(max=in_size - 1), weight
+
+
+def ring_resize(x: torch.Tensor, size: tuple[int, int], wrap: bool) -> torch.Tensor:
+    """Bilinear resize of (B, C, A, R) to (B, C, *size), circular along A when ``wrap``."""
+    for dim, out_size, circular in ((-2, size[0], wrap), (-1, size[1], False)):
+        in_size = x.shape[dim]
+        if in_size == out_size:
+            continue
+        i0, i1, weight = linear_resize_taps(in_size, out_size, circular, x.device)
+        shape = [1] * x.dim()
+        shape[dim] = out_size
+        weight = weight.to(x.dtype).reshape(shape)
+        x = x.index_select(dim, i0) * (1 - weight) + x.index_select(dim, i1) * weight
+    return x
+
+
+class RingUpsampleAdd(nn.Module):
+    """Bilinear upsampling to the skip's size (wrap-aware), 1x1 conv, InstanceNorm, add the skip."""
+
+    def __init__(self, in_channels: int, out_channels: int, wrap: bool) -> None:
+        super().__init__()
+        self.wrap = wrap
+        self.project = nn.Sequential(
+            nn.Conv2d(in_channels, out_channels, 1, bias=False), nn.InstanceNorm2d(out_channels, affine=True)
+        )
+
+    def forward(self, x: torch.Tensor, skip: torch.Tensor) -> torch.Tensor:
+        upsampled = ring_resize(x, (skip.shape[-2], skip.shape[-1]), self.wrap)
+        return self.project(upsampled) + skip
