@@ -217,7 +217,9 @@ class PolarBEVConfig:
             allowed = set(part.__dataclass_fields__)
             extra = set(values) - allowed
             if extra:
-                raise ValueError(f"unknown {part.__name__} fields {sorted(extra)}; expected a subset of {sorted(allowed)}")
+                raise ValueError(
+                    f"unknown {part.__name__} fields {sorted(extra)}; expected a subset of {sorted(allowed)}"
+                )
             values = {key: tuple(value) if isinstance(value, list) else value for key, value in values.items()}
             built[name] = part(**values)
         return cls(**built)

@@ -67,3 +67,46 @@ def cartesian_to_polar_indices(
     radial = rho / max_radius * num_radial - 0.5
     return torch.stack([angular, radial], dim=-1).to(dtype)
 
+
+def camera_from_bev(yaw: float, position: tuple[float, float, float] = (0.0, 0.0, 1.5)) -> torch.Tensor:
+    """(4, 4) float64 rigid transform BEV frame -> camera frame (x right, y down, z forward) of a
+    level camera at ``position`` metres whose optical axis points at ``yaw`` radians from +x."""
+    cos, sin = math.cos(yaw), math.sin(yaw)
+    forward = torch.tensor([cos, sin, 0.0], dtype=torch.float64)
+    right = torch.tensor([sin, -cos, 0.0], dtype=torch.float64)
+    down = torch.tensor([0.0, 0.0, -1.0], dtype=torch.float64)
+    rotation = torch.stack([right, down, forward])  # rows: camera axes in BEV coordinates
+    transform = torch.eye(4, dtype=torch.float64)
+    transform[:3, :3] = rotation
+    transform[:3, 3] = -rotation @ torch.tensor(position, dtype=torch.float64)
+    return transform
+
+
+def pinhole_intrinsics(image_size: tuple[int, int], horizontal_fov: float) -> torch.Tensor:
+    """(4, 4) float64 intrinsics (3x3 in the top-left) of a centred pinhole camera.
+
+    ``image_size`` is (H, W) pixels, ``horizontal_fov`` radians; square pixels.
+    """
+    height, width = image_size
+    focal = (width / 2) / math.tan(horizontal_fov / 2)
+    intrinsics = torch.eye(4, dtype=torch.float64)
+    intrinsics[0, 0] = intrinsics[1, 1] = focal
+    intrinsics[0, 2], intrinsics[1, 2] = width / 2, height / 2
+    return intrinsics
+
+
+def ring_rig_lidar2img(
+    num_cameras: int,
+    image_size: tuple[int, int],
+    horizontal_fov: float = math.radians(70.0),
+    height: float = 1.5,
+    first_yaw: float = 0.0,
+) -> torch.Tensor:
+    """(num_cameras, 4, 4) float32 ``lidar2img`` of level cameras spread evenly in yaw around the
+    ego origin at ``height`` metres: a stand-in rig for benchmarks, tests and examples."""
+    intrinsics = pinhole_intrinsics(image_size, horizontal_fov)
+    matrices = [
+        intrinsics @ camera_from_bev(first_yaw + 2 * math.pi * index / num_cameras, (0.0, 0.0, height))
+        for index in range(num_cameras)
+    ]
+    return torch.stack(matrices).float()

@@ -75,10 +75,12 @@ class ImageEncoder(nn.Module):
         """
         path = Path(path)
         if not path.is_file():
-            raise FileNotFoundError(f"pretrained encoder weights not found: {path} (expected an EfficientNet state dict)")
+            raise FileNotFoundError(
+                f"pretrained encoder weights not found: {path} (expected an EfficientNet state dict)"
+            )
         try:
             state = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as error:  # noqa: BLE001 - re-raised with the path named
+        except Exception as error:
             raise ValueError(f"cannot read pretrained encoder weights {path}: {error}") from error
         if not isinstance(state, dict):
             raise ValueError(f"{path} holds a {type(state).__name__}, expected an EfficientNet state dict")

@@ -30,9 +30,6 @@ class GridQueries(nn.Module):
 
     def forward(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Positional and content queries, each (A * R, C) in row-major cell order."""
-        if self.decomposed:
-            queries = self.axis0[:, None, :] + self.axis1[None, :, :]
-        else:
-            queries = self.cells
+        queries = self.axis0[:, None, :] + self.axis1[None, :, :] if self.decomposed else self.cells
         queries = queries.reshape(self.shape[0] * self.shape[1], 2 * self.channels)
         return queries[:, : self.channels], queries[:, self.channels :]

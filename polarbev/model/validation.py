@@ -16,7 +16,8 @@ def check_inputs(images: torch.Tensor, lidar2img: torch.Tensor, config: PolarBEV
     """Validate ``images`` (B, N, 3, H, W) and ``lidar2img`` (B, N, 4, 4) against ``config``.
 
     Raises ``ValueError`` naming the tensor, the expected and the actual shape; non-finite
-    calibration is rejected too (skipped while tracing, where values are symbolic).
+    calibration is rejected too (skipped while tracing and on the meta device, where values are
+    symbolic).
     """
     height, width = config.image.height, config.image.width
     if not isinstance(images, torch.Tensor) or images.dim() != 5 or images.shape[2] != 3:
@@ -43,6 +44,6 @@ def check_inputs(images: torch.Tensor, lidar2img: torch.Tensor, config: PolarBEV
         )
     if not images.is_floating_point() or not lidar2img.is_floating_point():
         raise ValueError(f"images and lidar2img must be floating point, got {images.dtype} and {lidar2img.dtype}")
-    if not _is_tracing() and not bool(torch.isfinite(lidar2img).all()):
+    if lidar2img.device.type != "meta" and not _is_tracing() and not bool(torch.isfinite(lidar2img).all()):
         bad = (~torch.isfinite(lidar2img)).flatten(2).any(-1).nonzero().tolist()
         raise ValueError(f"lidar2img has non-finite entries at (batch, camera) {bad}; check the calibration")

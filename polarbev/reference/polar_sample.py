@@ -38,9 +38,7 @@ def project_points(
     return projected[..., 0] / safe_depth, projected[..., 1] / safe_depth, depth
 
 
-def visibility_mask(
-    u: torch.Tensor, v: torch.Tensor, depth: torch.Tensor, image_size: tuple[int, int]
-) -> torch.Tensor:
+def visibility_mask(u: torch.Tensor, v: torch.Tensor, depth: torch.Tensor, image_size: tuple[int, int]) -> torch.Tensor:
     """(B, N, P) bool: in front of the camera and strictly inside the image."""
     height, width = image_size
     return (depth > MIN_DEPTH) & (u > 0) & (u < width) & (v > 0) & (v < height)

@@ -1,0 +1,151 @@
+"""The PolarBEV network: shapes, size, ablations, and errors on bad input."""
+
+import logging
+import math
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from polarbev import PolarBEV
+from polarbev import config as cfg
+from polarbev.geometry import ring_rig_lidar2img
+from polarbev.model.ring_layers import ring_resize
+from polarbev.model.summary import format_breakdown, parameter_breakdown
+
+
+def meta_model(config: cfg.PolarBEVConfig) -> PolarBEV:
+    with torch.device("meta"):
+        return PolarBEV(config)
+
+
+def paper_config(setting, size, iterations: int, cameras: int = 6) -> cfg.PolarBEVConfig:
+    config = cfg.with_iterations(setting(size()), iterations)
+    return cfg.with_model(config, num_cameras=cameras)
+
+
+@pytest.mark.parametrize("cameras", [1, 6])
+@pytest.mark.parametrize("size", [cfg.fast_224x480, cfg.large_448x960], ids=["224x480", "448x960"])
+@pytest.mark.parametrize("iterations", [1, 2, 3, 6])
+@pytest.mark.parametrize("setting", [cfg.setting1, cfg.setting2], ids=["setting1", "setting2"])
+def test_output_shapes(setting, size, iterations, cameras):
+    config = paper_config(setting, size, iterations, cameras)
+    height, width = config.image.height, config.image.width
+    with torch.device("meta"):
+        outputs = PolarBEV(config)(torch.empty(2, cameras, 3, height, width), torch.empty(2, cameras, 4, 4))
+    grid_x, grid_y = config.bev.shape
+    assert outputs["segmentation"].shape == (2, 2, grid_x, grid_y)
+    assert outputs["offset"].shape == (2, 2, grid_x, grid_y)
+    assert outputs["centerness"].shape == (2, 1, grid_x, grid_y)
+    assert outputs["polar"]["segmentation"].shape == (2, 2, 400, 100)
+    assert outputs["heights"].shape == (2, iterations, 400, 100)
+    assert outputs["aux_segmentation"] == []
+
+
+def test_real_forward_of_the_default_model_one_camera():
+    torch.manual_seed(0)
+    config = cfg.with_model(cfg.PolarBEVConfig(), num_cameras=1)
+    model = PolarBEV(config).eval()
+    lidar2img = ring_rig_lidar2img(1, (224, 480)).unsqueeze(0)
+    with torch.no_grad():
+        outputs = model(torch.randn(1, 1, 3, 224, 480), lidar2img)
+    assert outputs["segmentation"].shape == (1, 2, 200, 200)
+    assert torch.isfinite(outputs["segmentation"]).all()
+    assert ((outputs["centerness"] >= 0) & (outputs["centerness"] <= 1)).all()
+    torch.testing.assert_close(outputs["heights"][:, 0], torch.full((1, 400, 100), 1.0), msg="flat surface at z_hypo")
+
+
+def test_parameter_count_matches_the_paper():
+    counts = {t: parameter_breakdown(meta_model(cfg.with_iterations(None, t)))["total"] / 1e6 for t in (1, 2, 3, 6)}
+    assert counts[2] == pytest.approx(7.4, abs=0.15)
+    for iterations, paper in ((1, 7.3), (3, 7.5), (6, 7.8)):
+        assert counts[iterations] == pytest.approx(paper, abs=0.15)
+    assert counts[1] < counts[2] < counts[3] < counts[6]
+    table = format_breakdown(parameter_breakdown(meta_model(cfg.PolarBEVConfig())))
+    print(table)
+    assert "image_encoder" in table and "bev_encoder" in table
+
+
+@pytest.mark.parametrize(
+    "variant",
+    [cfg.rectangular_grid, cfg.zero_padding, cfg.per_cell_embedding, cfg.masked_sum, cfg.auxiliary_heads],
+)
+def test_ablations_train_end_to_end(variant):
+    """Every ablation runs forward and backward on the tiny preset, and the loss reaches the heights."""
+    torch.manual_seed(0)
+    config = variant(cfg.tiny())
+    model = PolarBEV(config).train()
+    lidar2img = ring_rig_lidar2img(6, (64, 128), math.radians(70)).unsqueeze(0).repeat(2, 1, 1, 1)
+    outputs = model(torch.randn(2, 6, 3, 64, 128), lidar2img)
+    assert outputs["segmentation"].shape == (2, 2, 80, 80)
+    expected_aux = config.model.num_iterations - 1 if config.model.auxiliary_heads else 0
+    assert len(outputs["aux_segmentation"]) == expected_aux
+    loss = outputs["segmentation"].square().mean() + sum(a.square().mean() for a in outputs["aux_segmentation"])
+    loss.backward()
+    assert model.surface.offset.weight.grad.abs().sum() > 0, "the surface must learn through the sampled heights"
+    assert model.image_encoder.fuse[-1].weight.grad.abs().sum() > 0
+
+
+def test_ring_resize_matches_interpolate_without_wrap_and_rolls_with_it():
+    x = torch.randn(2, 3, 10, 7)
+    torch.testing.assert_close(
+        ring_resize(x, (20, 13), wrap=False), F.interpolate(x, size=(20, 13), mode="bilinear", align_corners=False)
+    )
+    rolled = ring_resize(x.roll(3, dims=-2), (20, 13), wrap=True)
+    torch.testing.assert_close(rolled, ring_resize(x, (20, 13), wrap=True).roll(6, dims=-2))
+
+
+@pytest.fixture(scope="module")
+def tiny_model():
+    return PolarBEV(cfg.tiny()).eval()
+
+
+@pytest.mark.parametrize(
+    ("images", "lidar2img", "message"),
+    [
+        (torch.zeros(1, 6, 3, 64, 100), torch.zeros(1, 6, 4, 4), r"\(B, N, 3, 64, 128\)"),
+        (torch.zeros(6, 3, 64, 128), torch.zeros(1, 6, 4, 4), r"images must be \(B, N, 3, 64, 128\)"),
+        (torch.zeros(1, 6, 3, 64, 128), torch.zeros(1, 6, 3, 4), r"lidar2img must be \(B, N, 4, 4\)"),
+        (torch.zeros(1, 6, 3, 64, 128), torch.zeros(1, 5, 4, 4), "camera/batch mismatch"),
+        (torch.zeros(1, 5, 3, 64, 128), torch.zeros(1, 5, 4, 4), "built for 6 cameras"),
+    ],
+)
+def test_bad_shapes_are_rejected_with_the_expected_shape(tiny_model, images, lidar2img, message):
+    with pytest.raises(ValueError, match=message):
+        tiny_model(images, lidar2img)
+
+
+def test_non_finite_calibration_is_rejected(tiny_model):
+    lidar2img = ring_rig_lidar2img(6, (64, 128)).unsqueeze(0).clone()
+    lidar2img[0, 4, 1, 2] = float("nan")
+    with pytest.raises(ValueError, match=r"non-finite entries at \(batch, camera\) \[\[0, 4\]\]"):
+        tiny_model(torch.zeros(1, 6, 3, 64, 128), lidar2img)
+
+
+def test_pretrained_weights_load_from_a_local_file(tmp_path, caplog):
+    from efficientnet_pytorch import EfficientNet
+
+    source = EfficientNet.from_name("efficientnet-b4")
+    path = tmp_path / "efficientnet-b4.pth"
+    torch.save(source.state_dict(), path)
+    with caplog.at_level(logging.INFO, logger="polarbev"):
+        model = PolarBEV(cfg.with_model(cfg.tiny(), pretrained_encoder=str(path)))
+    assert "loaded pretrained encoder weights" in caplog.text
+    torch.testing.assert_close(model.image_encoder.stem[0].weight, source._conv_stem.weight)
+    torch.testing.assert_close(
+        model.image_encoder.blocks[21]._project_conv.weight, source._blocks[21]._project_conv.weight
+    )
+
+
+def test_missing_pretrained_path_and_random_init_warning(tmp_path, caplog):
+    with pytest.raises(FileNotFoundError, match=r"nope\.pth"):
+        PolarBEV(cfg.with_model(cfg.tiny(), pretrained_encoder=str(tmp_path / "nope.pth")))
+    corrupt = tmp_path / "corrupt.pth"
+    corrupt.write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match=r"corrupt\.pth"):
+        PolarBEV(cfg.with_model(cfg.tiny(), pretrained_encoder=str(corrupt)))
+    with caplog.at_level(logging.WARNING, logger="polarbev"):
+        PolarBEV(cfg.tiny())
+    assert [r.message for r in caplog.records].count(
+        "no pretrained encoder weights given: the EfficientNet backbone starts from random init"
+    ) == 1
