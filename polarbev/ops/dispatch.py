@@ -1,12 +1,26 @@
-"""Backend selection for the fused ops."""
+"""Backend selection for the fused ops.
+
+``POLARBEV_BACKEND`` picks the implementation:
+
+- ``auto`` (default): the Triton kernels (through ``torch.ops.polarbev.*``) for CUDA tensors of a
+  kernel dtype when triton is importable; the pure-torch reference otherwise.
+- ``reference``: always the reference.
+- ``triton``: always the kernels; an error for tensors they cannot take (CPU tensors work only
+  under ``TRITON_INTERPRET=1``).
+
+Signatures and shapes are those of :mod:`polarbev.reference`.
+"""
 
 from __future__ import annotations
 
 import os
 
-from polarbev import reference
+import torch
 
-BACKENDS = ("auto", "reference")
+from polarbev import reference
+from polarbev.ops import library
+
+BACKENDS = ("auto", "reference", "triton")
 
 
 def backend() -> str:
@@ -17,6 +31,43 @@ def backend() -> str:
     return name
 
 
-polar_sample = reference.polar_sample
-polar_to_cartesian = reference.polar_to_cartesian
+def use_kernels(tensor: torch.Tensor) -> bool:
+    """Whether an op on ``tensor`` runs the Triton kernel under the current backend."""
+    name = backend()
+    if name == "reference":
+        return False
+    if name == "auto":
+        return tensor.is_cuda and library.kernels_run_on(tensor)
+    if not library.kernels_run_on(tensor):
+        raise RuntimeError(
+            "POLARBEV_BACKEND=triton needs triton and a CUDA tensor (or a CPU tensor with TRITON_INTERPRET=1) "
+            f"of dtype {library.KERNEL_DTYPES}; got a {tensor.dtype} tensor on {tensor.device}"
+        )
+    return True
+
+
+def polar_sample(
+    features: torch.Tensor,
+    lidar2img: torch.Tensor,
+    cells: torch.Tensor,
+    heights: torch.Tensor,
+    camera_weights: torch.Tensor | None = None,
+    *,
+    image_size: tuple[int, int],
+) -> torch.Tensor:
+    """Multi-view projection + bilinear sampling + mask + camera sum: (B, P, C). See
+    :func:`polarbev.reference.polar_sample`."""
+    if use_kernels(features):
+        return torch.ops.polarbev.polar_sample(features, lidar2img, cells, heights, camera_weights, list(image_size))
+    return reference.polar_sample(features, lidar2img, cells, heights, camera_weights, image_size=image_size)
+
+
+def polar_to_cartesian(polar: torch.Tensor, sample_indices: torch.Tensor) -> torch.Tensor:
+    """Bilinear polar -> Cartesian resampling with angular wrap: (B, C, X, Y). See
+    :func:`polarbev.reference.polar_to_cartesian`."""
+    if use_kernels(polar):
+        return torch.ops.polarbev.polar_to_cartesian(polar, sample_indices)
+    return reference.polar_to_cartesian(polar, sample_indices)
+
+
 ring_conv2d = reference.ring_conv2d

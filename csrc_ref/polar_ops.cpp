@@ -1,0 +1,231 @@
+// Plain C++ oracle of the fused ops: scalar loops in float64, forward and backward.
+//
+// Used only by the tests, as an implementation independent of both the pure-torch
+// reference (grid_sample + einsum) and the Triton kernels. No cleverness on purpose:
+// every output element is computed by the textbook formula of polarbev/reference.
+//
+// polar_sample:
+//   features (B, N, Hf, Wf, C), lidar2img (B, N, 4, 4), cells (P, 2) metres,
+//   heights (B, P) metres, camera_weights (B, P, N) or an empty tensor, image (H, W) pixels.
+//   out[b, p, c] = sum_n w[b, p, n] * mask * bilinear(features[b, n, :, :, c], u Wf / W - 0.5, v Hf / H - 0.5)
+// polar_to_cartesian:
+//   polar (B, C, A, R), sample_indices (X, Y, 2) fractional (angular, radial) -> (B, C, X, Y),
+//   angular taps wrap modulo A, the radial index is clamped to [0, R - 1].
+
+#include <torch/extension.h>
+
+#include <cmath>
+#include <vector>
+
+namespace {
+
+constexpr double kMinDepth = 1e-5;
+
+struct Projection {
+  bool visible;
+  double fx, fy;    // feature-map coordinates
+  double dfx_dz;    // d fx / d z
+  double dfy_dz;    // d fy / d z
+};
+
+Projection project(const double* m, double x, double y, double z, int64_t H, int64_t W, int64_t Hf, int64_t Wf) {
+  const double ud = m[0] * x + m[1] * y + m[2] * z + m[3];
+  const double vd = m[4] * x + m[5] * y + m[6] * z + m[7];
+  const double d = m[8] * x + m[9] * y + m[10] * z + m[11];
+  Projection p{false, 0.0, 0.0, 0.0, 0.0};
+  if (!(d > kMinDepth)) return p;
+  const double u = ud / d, v = vd / d;
+  if (!(u > 0 && u < W && v > 0 && v < H)) return p;
+  const double sx = double(Wf) / double(W), sy = double(Hf) / double(H);
+  p.visible = true;
+  p.fx = u * sx - 0.5;
+  p.fy = v * sy - 0.5;
+  p.dfx_dz = (m[2] - u * m[10]) / d * sx;
+  p.dfy_dz = (m[6] - v * m[10]) / d * sy;
+  return p;
+}
+
+// One bilinear tap: feature pixel (iy, ix) with weight w, or nothing when outside the map.
+struct Tap {
+  int64_t iy, ix;
+  double w, dw_dfx, dw_dfy;
+};
+
+std::vector<Tap> taps(double fx, double fy, int64_t Hf, int64_t Wf) {
+  const double x0 = std::floor(fx), y0 = std::floor(fy);
+  const double ax = fx - x0, ay = fy - y0;
+  std::vector<Tap> out;
+  for (int dy = 0; dy < 2; ++dy) {
+    for (int dx = 0; dx < 2; ++dx) {
+      const int64_t iy = int64_t(y0) + dy, ix = int64_t(x0) + dx;
+      if (iy < 0 || iy >= Hf || ix < 0 || ix >= Wf) continue;
+      const double wx = dx ? ax : 1 - ax, wy = dy ? ay : 1 - ay;
+      out.push_back({iy, ix, wx * wy, (dx ? 1.0 : -1.0) * wy, (dy ? 1.0 : -1.0) * wx});
+    }
+  }
+  return out;
+}
+
+struct SampleArgs {
+  torch::Tensor features, lidar2img, cells, heights, weights;
+  bool has_weights;
+  int64_t B, N, Hf, Wf, C, P;
+};
+
+SampleArgs sample_args(const torch::Tensor& features, const torch::Tensor& lidar2img, const torch::Tensor& cells,
+                       const torch::Tensor& heights, const torch::Tensor& camera_weights) {
+  SampleArgs a;
+  a.features = features.to(torch::kFloat64).contiguous();
+  a.lidar2img = lidar2img.to(torch::kFloat64).contiguous();
+  a.cells = cells.to(torch::kFloat64).contiguous();
+  a.heights = heights.to(torch::kFloat64).contiguous();
+  a.has_weights = camera_weights.numel() > 0;
+  a.weights = a.has_weights ? camera_weights.to(torch::kFloat64).contiguous() : camera_weights;
+  a.B = features.size(0);
+  a.N = features.size(1);
+  a.Hf = features.size(2);
+  a.Wf = features.size(3);
+  a.C = features.size(4);
+  a.P = cells.size(0);
+  return a;
+}
+
+torch::Tensor polar_sample_forward(torch::Tensor features, torch::Tensor lidar2img, torch::Tensor cells,
+                                   torch::Tensor heights, torch::Tensor camera_weights, int64_t H, int64_t W) {
+  const SampleArgs a = sample_args(features, lidar2img, cells, heights, camera_weights);
+  auto out = torch::zeros({a.B, a.P, a.C}, torch::kFloat64);
+  const double* f = a.features.data_ptr<double>();
+  const double* m = a.lidar2img.data_ptr<double>();
+  const double* xy = a.cells.data_ptr<double>();
+  const double* z = a.heights.data_ptr<double>();
+  double* o = out.data_ptr<double>();
+  for (int64_t b = 0; b < a.B; ++b) {
+    for (int64_t p = 0; p < a.P; ++p) {
+      for (int64_t n = 0; n < a.N; ++n) {
+        const Projection pr = project(m + (b * a.N + n) * 16, xy[2 * p], xy[2 * p + 1], z[b * a.P + p], H, W, a.Hf,
+                                      a.Wf);
+        if (!pr.visible) continue;
+        const double w = a.has_weights ? a.weights.data_ptr<double>()[(b * a.P + p) * a.N + n] : 1.0;
+        for (const Tap& t : taps(pr.fx, pr.fy, a.Hf, a.Wf)) {
+          const double* src = f + (((b * a.N + n) * a.Hf + t.iy) * a.Wf + t.ix) * a.C;
+          for (int64_t c = 0; c < a.C; ++c) o[(b * a.P + p) * a.C + c] += w * t.w * src[c];
+        }
+      }
+    }
+  }
+  return out;
+}
+
+// Returns (grad_features (B, N, Hf, Wf, C), grad_heights (B, P), grad_camera_weights (B, P, N) or empty).
+std::vector<torch::Tensor> polar_sample_backward(torch::Tensor grad_out, torch::Tensor features,
+                                                 torch::Tensor lidar2img, torch::Tensor cells, torch::Tensor heights,
+                                                 torch::Tensor camera_weights, int64_t H, int64_t W) {
+  const SampleArgs a = sample_args(features, lidar2img, cells, heights, camera_weights);
+  const auto g_t = grad_out.to(torch::kFloat64).contiguous();
+  auto grad_f = torch::zeros_like(a.features);
+  auto grad_z = torch::zeros_like(a.heights);
+  auto grad_w = a.has_weights ? torch::zeros_like(a.weights) : torch::empty({0}, torch::kFloat64);
+  const double* f = a.features.data_ptr<double>();
+  const double* m = a.lidar2img.data_ptr<double>();
+  const double* xy = a.cells.data_ptr<double>();
+  const double* z = a.heights.data_ptr<double>();
+  const double* g = g_t.data_ptr<double>();
+  double* gf = grad_f.data_ptr<double>();
+  double* gz = grad_z.data_ptr<double>();
+  for (int64_t b = 0; b < a.B; ++b) {
+    for (int64_t p = 0; p < a.P; ++p) {
+      const double* gp = g + (b * a.P + p) * a.C;
+      for (int64_t n = 0; n < a.N; ++n) {
+        const Projection pr = project(m + (b * a.N + n) * 16, xy[2 * p], xy[2 * p + 1], z[b * a.P + p], H, W, a.Hf,
+                                      a.Wf);
+        if (!pr.visible) continue;
+        const double w = a.has_weights ? a.weights.data_ptr<double>()[(b * a.P + p) * a.N + n] : 1.0;
+        double dot_sample = 0.0, dot_dfx = 0.0, dot_dfy = 0.0;
+        for (const Tap& t : taps(pr.fx, pr.fy, a.Hf, a.Wf)) {
+          const int64_t base = (((b * a.N + n) * a.Hf + t.iy) * a.Wf + t.ix) * a.C;
+          for (int64_t c = 0; c < a.C; ++c) {
+            gf[base + c] += w * t.w * gp[c];
+            dot_sample += t.w * f[base + c] * gp[c];
+            dot_dfx += t.dw_dfx * f[base + c] * gp[c];
+            dot_dfy += t.dw_dfy * f[base + c] * gp[c];
+          }
+        }
+        gz[b * a.P + p] += w * (dot_dfx * pr.dfx_dz + dot_dfy * pr.dfy_dz);
+        if (a.has_weights) grad_w.data_ptr<double>()[(b * a.P + p) * a.N + n] = dot_sample;
+      }
+    }
+  }
+  return {grad_f, grad_z, grad_w};
+}
+
+struct PolarTaps {
+  int64_t a0, a1, r0, r1;
+  double wa, wr;
+};
+
+PolarTaps polar_taps(double angular, double radial, int64_t A, int64_t R) {
+  radial = std::min(std::max(radial, 0.0), double(R - 1));
+  const double a_floor = std::floor(angular);
+  const double r_floor = std::min(std::floor(radial), double(std::max<int64_t>(R - 2, 0)));
+  PolarTaps t;
+  t.wa = angular - a_floor;
+  t.wr = std::min(std::max(radial - r_floor, 0.0), 1.0);
+  t.a0 = ((int64_t(a_floor) % A) + A) % A;
+  t.a1 = (t.a0 + 1) % A;
+  t.r0 = int64_t(r_floor);
+  t.r1 = std::min(t.r0 + 1, R - 1);
+  return t;
+}
+
+torch::Tensor polar_to_cartesian_forward(torch::Tensor polar, torch::Tensor sample_indices) {
+  const auto pl = polar.to(torch::kFloat64).contiguous();
+  const auto idx = sample_indices.to(torch::kFloat64).contiguous();
+  const int64_t B = pl.size(0), C = pl.size(1), A = pl.size(2), R = pl.size(3);
+  const int64_t X = idx.size(0), Y = idx.size(1);
+  auto out = torch::zeros({B, C, X, Y}, torch::kFloat64);
+  const double* src = pl.data_ptr<double>();
+  const double* s = idx.data_ptr<double>();
+  double* o = out.data_ptr<double>();
+  for (int64_t q = 0; q < X * Y; ++q) {
+    const PolarTaps t = polar_taps(s[2 * q], s[2 * q + 1], A, R);
+    for (int64_t bc = 0; bc < B * C; ++bc) {
+      const double* map = src + bc * A * R;
+      const double near = (1 - t.wr) * map[t.a0 * R + t.r0] + t.wr * map[t.a0 * R + t.r1];
+      const double far = (1 - t.wr) * map[t.a1 * R + t.r0] + t.wr * map[t.a1 * R + t.r1];
+      o[bc * X * Y + q] = (1 - t.wa) * near + t.wa * far;
+    }
+  }
+  return out;
+}
+
+torch::Tensor polar_to_cartesian_backward(torch::Tensor grad_out, torch::Tensor sample_indices, int64_t A,
+                                          int64_t R) {
+  const auto g_t = grad_out.to(torch::kFloat64).contiguous();
+  const auto idx = sample_indices.to(torch::kFloat64).contiguous();
+  const int64_t B = g_t.size(0), C = g_t.size(1), X = g_t.size(2), Y = g_t.size(3);
+  auto grad = torch::zeros({B, C, A, R}, torch::kFloat64);
+  const double* g = g_t.data_ptr<double>();
+  const double* s = idx.data_ptr<double>();
+  double* gp = grad.data_ptr<double>();
+  for (int64_t q = 0; q < X * Y; ++q) {
+    const PolarTaps t = polar_taps(s[2 * q], s[2 * q + 1], A, R);
+    for (int64_t bc = 0; bc < B * C; ++bc) {
+      const double go = g[bc * X * Y + q];
+      double* map = gp + bc * A * R;
+      map[t.a0 * R + t.r0] += (1 - t.wa) * (1 - t.wr) * go;
+      map[t.a0 * R + t.r1] += (1 - t.wa) * t.wr * go;
+      map[t.a1 * R + t.r0] += t.wa * (1 - t.wr) * go;
+      map[t.a1 * R + t.r1] += t.wa * t.wr * go;
+    }
+  }
+  return grad;
+}
+
+}  // namespace
+
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.def("polar_sample_forward", &polar_sample_forward);
+  m.def("polar_sample_backward", &polar_sample_backward);
+  m.def("polar_to_cartesian_forward", &polar_to_cartesian_forward);
+  m.def("polar_to_cartesian_backward", &polar_to_cartesian_backward);
+}

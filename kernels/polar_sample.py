@@ -1,0 +1,462 @@
+"""Triton kernels of ``polar_sample``: projection, visibility mask, bilinear taps on channels-last
+features and the weighted sum over cameras, fused; forward and backward.
+
+Math and signatures are those of :func:`polarbev.reference.polar_sample`. One program owns
+``BLOCK_P`` points of one batch element and all ``C`` channels, loops over the cameras, and keeps
+everything per point in registers: no (B, N, P, C) intermediate exists in either direction.
+
+- Forward: one writer per output row, no atomics.
+- Backward: the gradients of the heights (through the perspective division) and of the camera
+  weights are reduced in registers and written once. The feature gradient is scattered with
+  float32 atomics, or, in deterministic mode, the kernel writes each tap's (pixel, weight) pair
+  and :mod:`polarbev.kernels.segment_gather` sums them in a fixed order.
+"""
+
+from __future__ import annotations
+
+import torch
+import triton
+import triton.language as tl
+
+from polarbev.reference.polar_sample import MIN_DEPTH
+
+from ._common import check_inputs, new_output, tuning_configs
+from .segment_gather import gather_by_key
+
+_MIN_DEPTH = tl.constexpr(MIN_DEPTH)
+
+# BLOCK_P points x BLOCK_C (= next power of two of C) channels per program. Small point blocks keep
+# the four tap tiles in registers at C = 64; the tuner picks per (N, C, dtype).
+_CONFIGS = [
+    triton.Config({"BLOCK_P": 32}, num_warps=4),
+    triton.Config({"BLOCK_P": 16}, num_warps=2),
+    triton.Config({"BLOCK_P": 64}, num_warps=4),
+    triton.Config({"BLOCK_P": 64}, num_warps=8),
+    triton.Config({"BLOCK_P": 128}, num_warps=8),
+]
+
+
+@triton.jit
+def _project(m_ptr, x, y, z, img_h, img_w, sx, sy):
+    """Project points (x, y, z) [BLOCK_P] through one camera's 4x4 ``lidar2img`` at ``m_ptr``.
+
+    Returns the visibility mask, the feature coordinates (fx, fy) (-2 where invisible) and their
+    derivatives d fx / d z, d fy / d z (pixels of the feature map per metre).
+    """
+    ud = tl.load(m_ptr + 0).to(tl.float32) * x + tl.load(m_ptr + 1).to(tl.float32) * y
+    ud += tl.load(m_ptr + 2).to(tl.float32) * z + tl.load(m_ptr + 3).to(tl.float32)
+    vd = tl.load(m_ptr + 4).to(tl.float32) * x + tl.load(m_ptr + 5).to(tl.float32) * y
+    vd += tl.load(m_ptr + 6).to(tl.float32) * z + tl.load(m_ptr + 7).to(tl.float32)
+    m22 = tl.load(m_ptr + 10).to(tl.float32)
+    d = tl.load(m_ptr + 8).to(tl.float32) * x + tl.load(m_ptr + 9).to(tl.float32) * y
+    d += m22 * z + tl.load(m_ptr + 11).to(tl.float32)
+    front = d > _MIN_DEPTH
+    safe_d = tl.where(front, d, 1.0)
+    u = ud / safe_d
+    v = vd / safe_d
+    visible = front & (u > 0) & (u < img_w) & (v > 0) & (v < img_h)
+    fx = tl.where(visible, u * sx - 0.5, -2.0)
+    fy = tl.where(visible, v * sy - 0.5, -2.0)
+    dfx_dz = tl.where(visible, (tl.load(m_ptr + 2).to(tl.float32) - u * m22) / safe_d * sx, 0.0)
+    dfy_dz = tl.where(visible, (tl.load(m_ptr + 6).to(tl.float32) - v * m22) / safe_d * sy, 0.0)
+    return visible, fx, fy, dfx_dz, dfy_dz
+
+
+@triton.jit
+def _load_points(cells_ptr, z_ptr, b, offs_p, pmask, P):
+    """(x, y, z) [BLOCK_P] float32 of the points ``offs_p`` of batch element ``b``."""
+    x = tl.load(cells_ptr + 2 * offs_p, mask=pmask, other=0.0).to(tl.float32)
+    y = tl.load(cells_ptr + 2 * offs_p + 1, mask=pmask, other=0.0).to(tl.float32)
+    z = tl.load(z_ptr + b * P + offs_p, mask=pmask, other=0.0).to(tl.float32)
+    return x, y, z
+
+
+@triton.jit
+def _camera_weight(cw_ptr, b, n, offs_p, visible, P, N, HAS_WEIGHTS: tl.constexpr):
+    """[BLOCK_P] weight of camera ``n``: ``camera_weights[b, p, n]`` (or 1), zero where invisible."""
+    if HAS_WEIGHTS:
+        w = tl.load(cw_ptr + (b * P + offs_p) * N + n, mask=visible, other=0.0).to(tl.float32)
+    else:
+        w = tl.where(visible, 1.0, 0.0)
+    return w
+
+
+@triton.jit
+def _tap_grid(fx, fy, visible, Hf, Wf):
+    """Integer corner (x0, y0), fractions (ax, ay) and the in-map masks of the two columns and rows."""
+    x0f = tl.floor(fx)
+    y0f = tl.floor(fy)
+    x0 = x0f.to(tl.int32)
+    y0 = y0f.to(tl.int32)
+    ok_x0 = visible & (x0 >= 0)
+    ok_x1 = visible & (x0 + 1 < Wf)
+    ok_y0 = visible & (y0 >= 0)
+    ok_y1 = visible & (y0 + 1 < Hf)
+    return x0, y0, fx - x0f, fy - y0f, ok_x0, ok_x1, ok_y0, ok_y1
+
+
+@triton.jit
+def _load_tap(cam_ptr, iy, ix, ok, Wf, C, offs_c, cmask):
+    """[BLOCK_P, BLOCK_C] float32 features of one camera at pixels (iy, ix), zero where not ``ok``."""
+    ptrs = cam_ptr + ((iy * Wf + ix) * C)[:, None] + offs_c[None, :]
+    return tl.load(ptrs, mask=ok[:, None] & cmask[None, :], other=0.0).to(tl.float32)
+
+
+@triton.jit
+def _scatter_tap(
+    gfeat_ptr,
+    keys_ptr,
+    tapw_ptr,
+    cam,
+    entry,
+    iy,
+    ix,
+    ok,
+    tap_w,
+    g,
+    pmask,
+    Hf,
+    Wf,
+    C,
+    num_pixels,
+    offs_c,
+    cmask,
+    ATOMIC: tl.constexpr,
+):
+    """Route ``tap_w * g`` to feature pixel (iy, ix) of camera ``cam``.
+
+    ATOMIC: float32 atomic add into ``gfeat`` (B*N*Hf*Wf, C). Otherwise: store the tap's flat pixel
+    index (``num_pixels``, a sentinel, where not ``ok``) and its weight at ``entry`` for a later gather.
+    """
+    pixel = (cam * Hf + iy) * Wf + ix
+    if ATOMIC:
+        ptrs = gfeat_ptr + pixel.to(tl.int64)[:, None] * C + offs_c[None, :]
+        tl.atomic_add(ptrs, tap_w[:, None] * g, mask=ok[:, None] & cmask[None, :], sem="relaxed")
+    else:
+        tl.store(keys_ptr + entry, tl.where(ok, pixel, num_pixels), mask=pmask)
+        tl.store(tapw_ptr + entry, tl.where(ok, tap_w, 0.0), mask=pmask)
+
+
+@triton.autotune(configs=tuning_configs(_CONFIGS), key=["N", "C"])
+@triton.jit
+def _forward_kernel(
+    feat_ptr,
+    l2i_ptr,
+    cells_ptr,
+    z_ptr,
+    cw_ptr,
+    out_ptr,
+    P,
+    N,
+    Hf,
+    Wf,
+    C,
+    img_h,
+    img_w,
+    sx,
+    sy,
+    HAS_WEIGHTS: tl.constexpr,
+    BLOCK_P: tl.constexpr,
+    BLOCK_C: tl.constexpr,
+):
+    """out[b, p, :] = sum_n w[b, p, n] * mask * bilinear(features[b, n], fx, fy); grid (cdiv(P, BLOCK_P), B)."""
+    b = tl.program_id(1)
+    offs_p = tl.program_id(0) * BLOCK_P + tl.arange(0, BLOCK_P)
+    pmask = offs_p < P
+    offs_c = tl.arange(0, BLOCK_C)
+    cmask = offs_c < C
+    x, y, z = _load_points(cells_ptr, z_ptr, b, offs_p, pmask, P)
+    acc = tl.zeros((BLOCK_P, BLOCK_C), dtype=tl.float32)
+    for n in range(N):
+        cam = b * N + n
+        visible, fx, fy, _, _ = _project(l2i_ptr + cam * 16, x, y, z, img_h, img_w, sx, sy)
+        visible = visible & pmask
+        w = _camera_weight(cw_ptr, b, n, offs_p, visible, P, N, HAS_WEIGHTS)
+        x0, y0, ax, ay, ok_x0, ok_x1, ok_y0, ok_y1 = _tap_grid(fx, fy, visible, Hf, Wf)
+        cam_ptr = feat_ptr + cam.to(tl.int64) * Hf * Wf * C
+        acc += (w * (1 - ax) * (1 - ay))[:, None] * _load_tap(cam_ptr, y0, x0, ok_y0 & ok_x0, Wf, C, offs_c, cmask)
+        acc += (w * ax * (1 - ay))[:, None] * _load_tap(cam_ptr, y0, x0 + 1, ok_y0 & ok_x1, Wf, C, offs_c, cmask)
+        acc += (w * (1 - ax) * ay)[:, None] * _load_tap(cam_ptr, y0 + 1, x0, ok_y1 & ok_x0, Wf, C, offs_c, cmask)
+        acc += (w * ax * ay)[:, None] * _load_tap(cam_ptr, y0 + 1, x0 + 1, ok_y1 & ok_x1, Wf, C, offs_c, cmask)
+    rows = (b * P + offs_p).to(tl.int64)
+    out_ptrs = out_ptr + rows[:, None] * C + offs_c[None, :]
+    tl.store(out_ptrs, acc.to(out_ptr.dtype.element_ty), mask=pmask[:, None] & cmask[None, :])
+
+
+@triton.autotune(configs=tuning_configs(_CONFIGS), key=["N", "C", "ATOMIC"], reset_to_zero=["gfeat_ptr"])
+@triton.jit
+def _backward_kernel(
+    grad_ptr,
+    feat_ptr,
+    l2i_ptr,
+    cells_ptr,
+    z_ptr,
+    cw_ptr,
+    gfeat_ptr,
+    gz_ptr,
+    gcw_ptr,
+    keys_ptr,
+    tapw_ptr,
+    P,
+    N,
+    Hf,
+    Wf,
+    C,
+    num_pixels,
+    img_h,
+    img_w,
+    sx,
+    sy,
+    HAS_WEIGHTS: tl.constexpr,
+    ATOMIC: tl.constexpr,
+    BLOCK_P: tl.constexpr,
+    BLOCK_C: tl.constexpr,
+):
+    """Gradients of :func:`_forward_kernel` for ``BLOCK_P`` points; grid (cdiv(P, BLOCK_P), B).
+
+    Per camera: the four tap tiles give four dot products with the output gradient g [BLOCK_P, C],
+    from which d out/d w (the bilinear sample . g) and d out/d z (the bilinear derivative along the
+    projected motion of the point as z changes) follow without leaving registers.
+    """
+    b = tl.program_id(1)
+    offs_p = tl.program_id(0) * BLOCK_P + tl.arange(0, BLOCK_P)
+    pmask = offs_p < P
+    offs_c = tl.arange(0, BLOCK_C)
+    cmask = offs_c < C
+    x, y, z = _load_points(cells_ptr, z_ptr, b, offs_p, pmask, P)
+    rows = (b * P + offs_p).to(tl.int64)
+    g = tl.load(grad_ptr + rows[:, None] * C + offs_c[None, :], mask=pmask[:, None] & cmask[None, :], other=0.0)
+    g = g.to(tl.float32)
+    grad_z = tl.zeros((BLOCK_P,), dtype=tl.float32)
+    for n in range(N):
+        cam = b * N + n
+        visible, fx, fy, dfx_dz, dfy_dz = _project(l2i_ptr + cam * 16, x, y, z, img_h, img_w, sx, sy)
+        visible = visible & pmask
+        w = _camera_weight(cw_ptr, b, n, offs_p, visible, P, N, HAS_WEIGHTS)
+        x0, y0, ax, ay, ok_x0, ok_x1, ok_y0, ok_y1 = _tap_grid(fx, fy, visible, Hf, Wf)
+        cam_ptr = feat_ptr + cam.to(tl.int64) * Hf * Wf * C
+        ok00 = ok_y0 & ok_x0
+        ok01 = ok_y0 & ok_x1
+        ok10 = ok_y1 & ok_x0
+        ok11 = ok_y1 & ok_x1
+        d00 = tl.sum(_load_tap(cam_ptr, y0, x0, ok00, Wf, C, offs_c, cmask) * g, axis=1)
+        d01 = tl.sum(_load_tap(cam_ptr, y0, x0 + 1, ok01, Wf, C, offs_c, cmask) * g, axis=1)
+        d10 = tl.sum(_load_tap(cam_ptr, y0 + 1, x0, ok10, Wf, C, offs_c, cmask) * g, axis=1)
+        d11 = tl.sum(_load_tap(cam_ptr, y0 + 1, x0 + 1, ok11, Wf, C, offs_c, cmask) * g, axis=1)
+        w00 = (1 - ax) * (1 - ay)
+        w01 = ax * (1 - ay)
+        w10 = (1 - ax) * ay
+        w11 = ax * ay
+        if HAS_WEIGHTS:
+            sample_dot = tl.where(visible, w00 * d00 + w01 * d01 + w10 * d10 + w11 * d11, 0.0)
+            tl.store(gcw_ptr + rows * N + n, sample_dot.to(gcw_ptr.dtype.element_ty), mask=pmask)
+        d_dfx = (1 - ay) * (d01 - d00) + ay * (d11 - d10)
+        d_dfy = (1 - ax) * (d10 - d00) + ax * (d11 - d01)
+        grad_z += w * (d_dfx * dfx_dz + d_dfy * dfy_dz)
+        entry = ((cam * P).to(tl.int64) + offs_p) * 4
+        _scatter_tap(
+            gfeat_ptr,
+            keys_ptr,
+            tapw_ptr,
+            cam,
+            entry,
+            y0,
+            x0,
+            ok00,
+            w * w00,
+            g,
+            pmask,
+            Hf,
+            Wf,
+            C,
+            num_pixels,
+            offs_c,
+            cmask,
+            ATOMIC,
+        )
+        _scatter_tap(
+            gfeat_ptr,
+            keys_ptr,
+            tapw_ptr,
+            cam,
+            entry + 1,
+            y0,
+            x0 + 1,
+            ok01,
+            w * w01,
+            g,
+            pmask,
+            Hf,
+            Wf,
+            C,
+            num_pixels,
+            offs_c,
+            cmask,
+            ATOMIC,
+        )
+        _scatter_tap(
+            gfeat_ptr,
+            keys_ptr,
+            tapw_ptr,
+            cam,
+            entry + 2,
+            y0 + 1,
+            x0,
+            ok10,
+            w * w10,
+            g,
+            pmask,
+            Hf,
+            Wf,
+            C,
+            num_pixels,
+            offs_c,
+            cmask,
+            ATOMIC,
+        )
+        _scatter_tap(
+            gfeat_ptr,
+            keys_ptr,
+            tapw_ptr,
+            cam,
+            entry + 3,
+            y0 + 1,
+            x0 + 1,
+            ok11,
+            w * w11,
+            g,
+            pmask,
+            Hf,
+            Wf,
+            C,
+            num_pixels,
+            offs_c,
+            cmask,
+            ATOMIC,
+        )
+    tl.store(gz_ptr + rows, grad_z.to(gz_ptr.dtype.element_ty), mask=pmask)
+
+
+def _geometry(features: torch.Tensor, image_size: tuple[int, int]) -> dict[str, float]:
+    """Image size and feature stride arguments shared by both kernels."""
+    height, width = image_size
+    return {
+        "img_h": float(height),
+        "img_w": float(width),
+        "sx": features.shape[3] / width,
+        "sy": features.shape[2] / height,
+    }
+
+
+def _prepare(
+    features: torch.Tensor,
+    lidar2img: torch.Tensor,
+    cells: torch.Tensor,
+    heights: torch.Tensor,
+    camera_weights: torch.Tensor | None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """Contiguous inputs on one device; lidar2img and cells in float32."""
+    check_inputs(features, lidar2img, cells, heights, *([] if camera_weights is None else [camera_weights]))
+    return (
+        features.contiguous(),
+        lidar2img.to(torch.float32).contiguous(),
+        cells.to(torch.float32).contiguous(),
+        heights.contiguous(),
+        None if camera_weights is None else camera_weights.contiguous(),
+    )
+
+
+def polar_sample_forward(
+    features: torch.Tensor,
+    lidar2img: torch.Tensor,
+    cells: torch.Tensor,
+    heights: torch.Tensor,
+    camera_weights: torch.Tensor | None,
+    image_size: tuple[int, int],
+) -> torch.Tensor:
+    """Fused forward of :func:`polarbev.reference.polar_sample`.
+
+    Args:
+        features: (B, N, Hf, Wf, C) channels-last, float32/float16/bfloat16.
+        lidar2img: (B, N, 4, 4) BEV point -> (u d, v d, d, 1) in input pixels.
+        cells: (P, 2) cell (x, y) metres.
+        heights: (B, P) cell z metres.
+        camera_weights: (B, P, N) or None.
+        image_size: (H, W) input pixels.
+
+    Returns:
+        (B, P, C) in the dtype of ``features``.
+    """
+    features, lidar2img, cells, heights, camera_weights = _prepare(features, lidar2img, cells, heights, camera_weights)
+    batch, cameras, feat_h, feat_w, channels = features.shape
+    points = cells.shape[0]
+    out = new_output((batch, points, channels), features.dtype, features.device)
+    if out.numel() == 0:
+        return out
+
+    def grid(meta: dict) -> tuple[int, int]:
+        return (triton.cdiv(points, meta["BLOCK_P"]), batch)
+
+    _forward_kernel[grid](
+        features, lidar2img, cells, heights, heights if camera_weights is None else camera_weights, out,
+        points, cameras, feat_h, feat_w, channels, **_geometry(features, image_size),
+        HAS_WEIGHTS=camera_weights is not None, BLOCK_C=triton.next_power_of_2(channels),
+    )  # fmt: skip
+    return out
+
+
+def polar_sample_backward(
+    grad_out: torch.Tensor,
+    features: torch.Tensor,
+    lidar2img: torch.Tensor,
+    cells: torch.Tensor,
+    heights: torch.Tensor,
+    camera_weights: torch.Tensor | None,
+    image_size: tuple[int, int],
+    *,
+    deterministic: bool = False,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """Gradients of :func:`polar_sample_forward` with respect to features, heights and camera weights.
+
+    Args:
+        grad_out: (B, P, C) gradient of the output.
+        deterministic: sum the feature gradient in a fixed order (no atomics) instead of scattering
+            it with float32 atomics; costs a sort of the B*N*P*4 taps and a gather pass.
+
+    Returns:
+        grad_features (B, N, Hf, Wf, C), grad_heights (B, P), grad_camera_weights (B, P, N) or None,
+        each in the dtype of its input.
+    """
+    features, lidar2img, cells, heights, camera_weights = _prepare(features, lidar2img, cells, heights, camera_weights)
+    batch, cameras, feat_h, feat_w, channels = features.shape
+    points = cells.shape[0]
+    device = features.device
+    num_pixels = batch * cameras * feat_h * feat_w
+    grad_z = new_output((batch, points), heights.dtype, device)
+    grad_w = None if camera_weights is None else new_output(tuple(camera_weights.shape), camera_weights.dtype, device)
+    if deterministic:
+        grad_feat = torch.empty(0, dtype=torch.float32, device=device)
+        keys = torch.empty((batch, cameras, points, 4), dtype=torch.int32, device=device)
+        tap_w = new_output((batch, cameras, points, 4), torch.float32, device)
+    else:
+        grad_feat = torch.zeros((num_pixels, channels), dtype=torch.float32, device=device)
+        keys = tap_w = grad_feat
+    if grad_z.numel() > 0:
+
+        def grid(meta: dict) -> tuple[int, int]:
+            return (triton.cdiv(points, meta["BLOCK_P"]), batch)
+
+        _backward_kernel[grid](
+            grad_out.contiguous(), features, lidar2img, cells, heights,
+            heights if camera_weights is None else camera_weights,
+            grad_feat, grad_z, grad_z if grad_w is None else grad_w, keys, tap_w,
+            points, cameras, feat_h, feat_w, channels, num_pixels, **_geometry(features, image_size),
+            HAS_WEIGHTS=camera_weights is not None, ATOMIC=not deterministic,
+            BLOCK_C=triton.next_power_of_2(channels),
+        )  # fmt: skip
+    if deterministic:
+        entries = torch.arange(keys.numel(), device=device)
+        rows = (entries // (cameras * points * 4)) * points + (entries // 4) % points
+        grad_feat = gather_by_key(keys.reshape(-1), rows, tap_w.reshape(-1), grad_out.reshape(-1, channels), num_pixels)
+    grad_features = grad_feat.reshape(features.shape).to(features.dtype)
+    return grad_features, grad_z, grad_w

@@ -1,0 +1,52 @@
+"""Build and load the C++ oracle of the fused ops (``csrc_ref/``), for tests only.
+
+The oracle is a scalar float64 implementation of ``polar_sample`` and ``polar_to_cartesian``
+(forward and backward), independent of both the pure-torch reference and the Triton kernels.
+It is compiled on first use with :func:`torch.utils.cpp_extension.load` and cached per torch
+version under ``$POLARBEV_CACHE`` (default ``~/.cache/polarbev``), so later runs only load it.
+It needs a source checkout (the ``.cpp`` files are not installed) and a C++ compiler.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+from pathlib import Path
+from types import ModuleType
+
+import torch
+
+SOURCES = (Path(__file__).resolve().parents[2] / "csrc_ref" / "polar_ops.cpp",)
+
+
+def cache_dir() -> Path:
+    """Where the compiled oracle lives: one folder per torch version."""
+    root = Path(os.environ.get("POLARBEV_CACHE", Path.home() / ".cache" / "polarbev"))
+    return root / f"csrc_ref-torch{torch.__version__.replace('+', '_')}"
+
+
+@functools.cache
+def load_oracle() -> ModuleType:
+    """The compiled oracle module (built on the first call of the process if not cached).
+
+    Functions (all return float64 CPU tensors):
+        polar_sample_forward(features, lidar2img, cells, heights, camera_weights_or_empty, H, W) -> (B, P, C)
+        polar_sample_backward(grad_out, features, lidar2img, cells, heights, camera_weights_or_empty, H, W)
+            -> [grad_features (B, N, Hf, Wf, C), grad_heights (B, P), grad_camera_weights (B, P, N) or empty]
+        polar_to_cartesian_forward(polar, sample_indices) -> (B, C, X, Y)
+        polar_to_cartesian_backward(grad_out, sample_indices, A, R) -> (B, C, A, R)
+    """
+    missing = [str(path) for path in SOURCES if not path.is_file()]
+    if missing:
+        raise FileNotFoundError(f"the C++ oracle needs a source checkout; missing {missing}")
+    from torch.utils.cpp_extension import load
+
+    build = cache_dir()
+    build.mkdir(parents=True, exist_ok=True)
+    return load(
+        name="polarbev_csrc_ref",
+        sources=[str(path) for path in SOURCES],
+        build_directory=str(build),
+        extra_cflags=["-O1"],
+        verbose=False,
+    )
