@@ -1,5 +1,11 @@
 """PolarBEV: camera-only bird's-eye-view vehicle segmentation with polar rasterisation,
-iterative surface estimation and fused Triton kernels."""
+iterative surface estimation and fused Triton kernels.
+
+``PolarBEV`` is imported on first use, so the configuration, ops, losses and metrics import
+without the image-encoder dependency.
+"""
+
+from typing import Any
 
 from polarbev.config import (
     BEVGridConfig,
@@ -9,7 +15,6 @@ from polarbev.config import (
     PolarGridConfig,
     preset,
 )
-from polarbev.model import PolarBEV
 
 __all__ = [
     "BEVGridConfig",
@@ -21,3 +26,11 @@ __all__ = [
     "preset",
 ]
 __version__ = "0.1.0"
+
+
+def __getattr__(name: str) -> Any:
+    if name == "PolarBEV":
+        from polarbev.model import PolarBEV
+
+        return PolarBEV
+    raise AttributeError(f"module 'polarbev' has no attribute {name!r}")

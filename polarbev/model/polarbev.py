@@ -6,7 +6,7 @@ import torch
 from torch import nn
 
 from polarbev import ops
-from polarbev.config import PolarBEVConfig
+from polarbev.config import BEVGridConfig, PolarBEVConfig
 from polarbev.geometry import cartesian_to_polar_indices, query_cell_centres
 from polarbev.model.bev_encoder import BEVEncoderDecoder, Head, Heads
 from polarbev.model.image_encoder import ImageEncoder
@@ -67,6 +67,26 @@ class PolarBEV(nn.Module):
         if self.cartesian_indices is None:
             return grid_map
         return ops.polar_to_cartesian(grid_map, self.cartesian_indices)
+
+    def resample(self, polar: dict[str, torch.Tensor], bev: BEVGridConfig) -> dict[str, torch.Tensor]:
+        """The head maps of ``polar`` (B, *, A, R) on another Cartesian grid ``bev``, (B, *, X', Y').
+
+        The polar map is resolution-free, so one model can be scored on settings 1 and 2; offsets
+        are rescaled from this model's cells to ``bev``'s cells. ``bev`` must lie within R_max.
+        """
+        if bev == self.config.bev:
+            return {name: self.to_cartesian(value) for name, value in polar.items()}
+        if self.cartesian_indices is None or bev.half_diagonal > self.config.max_radius + 1e-6:
+            raise ValueError(
+                f"cannot resample this model's {self.config.grid.kind} grid (R_max {self.config.max_radius:.1f} m) "
+                f"onto {bev}: only a polar model whose R_max covers the grid can"
+            )
+        grid = self.config.grid
+        indices = cartesian_to_polar_indices(bev, grid.num_angular, grid.num_radial, self.config.max_radius)
+        indices = indices.to(self.cartesian_indices.device)
+        maps = {name: ops.polar_to_cartesian(value, indices) for name, value in polar.items()}
+        maps["offset"] = maps["offset"] * (self.config.bev.resolution / bev.resolution)
+        return maps
 
     def encode_images(self, images: torch.Tensor) -> torch.Tensor:
         """(B, N, 3, H, W) -> (B, N, H/8, W/8, C) channels-last features."""
