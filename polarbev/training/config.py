@@ -1,0 +1,79 @@
+"""Configuration of a training run (the recipe of SPEC section 8 as defaults)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Any, Literal
+
+from polarbev.config import VisibilityMode
+
+Precision = Literal["fp32", "bf16", "fp16"]
+
+
+@dataclass
+class TrainConfig:
+    """Everything a ``polarbev train`` run needs.
+
+    Attributes:
+        dataroot: a nuScenes-format dataset folder (real or synthetic).
+        version: the dataset version folder, e.g. ``v1.0-trainval`` or ``v1.0-mini``.
+        train_split / val_split: split names of ``nuscenes.utils.splits``.
+        output_dir: where checkpoints, the metrics log and the curve plot go.
+        preset: a :data:`polarbev.config.PRESETS` name; ``overrides`` patches its sections,
+            e.g. ``{"model": {"num_iterations": 3}}``.
+        steps: optimiser steps (the one-cycle schedule spans them).
+        batch_size: samples per process and forward pass.
+        global_batch: samples per optimiser step over all processes (gradient accumulation
+            makes up the difference); None = ``batch_size * world_size``.
+        precision: autocast dtype; fp16 uses a gradient scaler.
+        max_minutes: stop (and save) after this wall time, None = no bound.
+        resume: a checkpoint to continue from exactly (model, optimiser, schedule, scaler,
+            step, data position, random state).
+    """
+
+    dataroot: str
+    output_dir: str
+    version: str = "v1.0-trainval"
+    train_split: str = "train"
+    val_split: str = "val"
+    preset: str = "default"
+    overrides: dict[str, dict[str, Any]] = field(default_factory=dict)
+    visibility: VisibilityMode = "mask"
+    steps: int = 30_000
+    batch_size: int = 2
+    global_batch: int | None = 16
+    max_lr: float = 4e-3
+    weight_decay: float = 1e-7
+    grad_clip: float = 5.0
+    precision: Precision = "fp32"
+    num_workers: int = 4
+    log_every: int = 10
+    val_every: int = 1000
+    checkpoint_every: int = 1000
+    max_minutes: float | None = None
+    max_val_samples: int | None = None
+    seed: int = 0
+    resume: str | None = None
+    device: str = "auto"
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.precision not in ("fp32", "bf16", "fp16"):
+            raise ValueError(f"precision must be fp32, bf16 or fp16, got {self.precision!r}")
+        for name in ("steps", "batch_size", "log_every", "val_every", "checkpoint_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
+
+    def accumulation_steps(self, world_size: int) -> int:
+        """Forward/backward passes per optimiser step so that one step sees ``global_batch`` samples."""
+        per_pass = self.batch_size * world_size
+        if self.global_batch is None:
+            return 1
+        if self.global_batch % per_pass:
+            raise ValueError(
+                f"global_batch {self.global_batch} is not a multiple of batch_size x processes = {per_pass}"
+            )
+        return self.global_batch // per_pass
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)

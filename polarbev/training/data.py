@@ -1,0 +1,45 @@
+"""Datasets and loaders of a training run."""
+
+from __future__ import annotations
+
+from torch.utils.data import DataLoader, Dataset, Subset
+
+from polarbev.config import PolarBEVConfig
+from polarbev.training.config import TrainConfig
+from polarbev.training.distributed import DistributedContext
+from polarbev.training.evaluation import LabelSets, evaluation_label_sets
+
+
+def build_datasets(cfg: TrainConfig, model_config: PolarBEVConfig) -> tuple[Dataset, Dataset, LabelSets]:
+    """The training split (targets ``"train"`` on the model's grid and ``cfg.visibility``), the
+    validation split (every evaluation label set), and those label sets. One devkit instance is
+    shared by both."""
+    from nuscenes.nuscenes import NuScenes
+
+    from polarbev.data import NuScenesBEV
+
+    nusc = NuScenes(version=cfg.version, dataroot=cfg.dataroot, verbose=False)
+    train_set = NuScenesBEV(
+        cfg.dataroot,
+        cfg.version,
+        cfg.train_split,
+        image=model_config.image,
+        label_sets={"train": (model_config.bev, cfg.visibility)},
+        nusc=nusc,
+    )
+    label_sets = evaluation_label_sets(model_config)
+    val_set = NuScenesBEV(
+        cfg.dataroot, cfg.version, cfg.val_split, image=model_config.image, label_sets=label_sets, nusc=nusc
+    )
+    if cfg.max_val_samples is not None:
+        val_set = Subset(val_set, range(min(cfg.max_val_samples, len(val_set))))
+    return train_set, val_set, label_sets
+
+
+def evaluation_batches(dataset: Dataset, context: DistributedContext, cfg: TrainConfig) -> DataLoader:
+    """This rank's share of ``dataset`` (samples rank, rank + world, ...; no padding, so pooled
+    counters over the ranks equal a single-process pass), in order."""
+    from polarbev.data import collate
+
+    share = Subset(dataset, range(context.rank, len(dataset), context.world_size))
+    return DataLoader(share, batch_size=cfg.batch_size, num_workers=cfg.num_workers, collate_fn=collate)

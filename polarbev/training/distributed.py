@@ -1,0 +1,79 @@
+"""Process-group set-up for ``torchrun`` launches (PyTorch's own DDP), and the single-process case."""
+
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import dataclass
+
+import torch
+import torch.distributed as dist
+from torch import nn
+
+LOGGER = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class DistributedContext:
+    """Rank, world size and device of this process."""
+
+    rank: int
+    world_size: int
+    local_rank: int
+    device: torch.device
+
+    @property
+    def distributed(self) -> bool:
+        return self.world_size > 1
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+    def barrier(self) -> None:
+        if self.distributed:
+            dist.barrier()
+
+
+def pick_device(name: str, local_rank: int) -> torch.device:
+    """``auto`` -> this process's CUDA device when there is one, else the CPU."""
+    if name == "auto":
+        return torch.device("cuda", local_rank) if torch.cuda.is_available() else torch.device("cpu")
+    device = torch.device(name)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {name!r} asked for, but CUDA is not available")
+    return device
+
+
+def init_distributed(device_name: str = "auto") -> DistributedContext:
+    """Join the process group that ``torchrun`` describes in the environment (RANK, WORLD_SIZE,
+    LOCAL_RANK, MASTER_ADDR/PORT); without those variables, a single process.
+
+    The backend is NCCL on CUDA and gloo on the CPU.
+    """
+    world_size = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    device = pick_device(device_name, local_rank)
+    if world_size > 1 and not dist.is_initialized():
+        if device.type == "cuda":
+            torch.cuda.set_device(device)
+        dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
+    return DistributedContext(rank, world_size, local_rank, device)
+
+
+def shutdown_distributed() -> None:
+    if dist.is_available() and dist.is_initialized():
+        dist.destroy_process_group()
+
+
+def wrap_for_training(model: nn.Module, context: DistributedContext) -> nn.Module:
+    """DDP with synchronised BatchNorm on CUDA; DDP with per-process BatchNorm on the CPU
+    (PyTorch's SyncBatchNorm runs on GPUs only); the model itself in one process."""
+    if not context.distributed:
+        return model
+    if context.device.type == "cuda":
+        model = nn.SyncBatchNorm.convert_sync_batchnorm(model)
+        return nn.parallel.DistributedDataParallel(model, device_ids=[context.device.index])
+    LOGGER.warning("gloo on the CPU: BatchNorm statistics stay per process (SyncBatchNorm needs CUDA)")
+    return nn.parallel.DistributedDataParallel(model)

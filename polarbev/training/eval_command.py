@@ -1,0 +1,65 @@
+"""``polarbev eval``: score a checkpoint on a split and print the paper's table rows."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+from pathlib import Path
+
+from polarbev.atomic import atomic_write_text
+from polarbev.training.arguments import add_data_arguments
+from polarbev.training.config import TrainConfig
+from polarbev.training.data import evaluation_batches
+from polarbev.training.distributed import init_distributed, shutdown_distributed
+from polarbev.training.evaluation import evaluate, evaluation_label_sets, format_results
+from polarbev.training.loop import load_model
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_data_arguments(parser)
+    parser.add_argument("--checkpoint", required=True, help="a checkpoint written by polarbev train")
+    parser.add_argument("--split", default="val")
+    parser.add_argument("--max-samples", type=int, default=None, help="score the first N samples only")
+    parser.add_argument("--output", default=None, help="JSON file for the scores (default: beside the checkpoint)")
+
+
+def evaluate_checkpoint(args: argparse.Namespace) -> dict[str, dict[str, float]]:
+    """Scores of ``args.checkpoint`` on ``args.split`` for every label set it can be scored on."""
+    from polarbev.data import NuScenesBEV
+
+    context = init_distributed(args.device)
+    try:
+        model = load_model(args.checkpoint, context.device)
+        label_sets = evaluation_label_sets(model.config)
+        dataset = NuScenesBEV(args.dataroot, args.version, args.split, image=model.config.image, label_sets=label_sets)
+        if args.max_samples is not None:
+            from torch.utils.data import Subset
+
+            dataset = Subset(dataset, range(min(args.max_samples, len(dataset))))
+        loader_cfg = TrainConfig(
+            dataroot=args.dataroot, output_dir=".", batch_size=args.batch_size, num_workers=args.workers
+        )
+        batches = evaluation_batches(dataset, context, loader_cfg)
+        results = evaluate(model, batches, label_sets, context.device, args.precision)
+        if context.is_main:
+            output = Path(args.output) if args.output else Path(args.checkpoint).with_suffix(".eval.json")
+            record = {
+                "checkpoint": str(args.checkpoint),
+                "split": args.split,
+                "samples": len(dataset),
+                "results": results,
+            }
+            atomic_write_text(output, json.dumps(record, indent=2, sort_keys=True))
+            print(format_results(results))
+            print(f"wrote {output}")
+        return results
+    finally:
+        if context.distributed:
+            shutdown_distributed()
+
+
+def run(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    evaluate_checkpoint(args)
+    return 0

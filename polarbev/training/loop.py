@@ -1,0 +1,316 @@
+"""The training loop: DDP-ready, mixed precision, gradient accumulation, exact resume."""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch.utils.data import DataLoader
+from tqdm.auto import tqdm
+
+from polarbev.config import PolarBEVConfig, preset
+from polarbev.losses import PolarBEVLoss
+from polarbev.model import PolarBEV
+from polarbev.training.checkpoint import load_checkpoint, save_checkpoint
+from polarbev.training.config import TrainConfig
+from polarbev.training.data import build_datasets, evaluation_batches
+from polarbev.training.distributed import DistributedContext, init_distributed, shutdown_distributed, wrap_for_training
+from polarbev.training.evaluation import autocast, evaluate, move_batch
+from polarbev.training.metrics_log import MetricsLog
+from polarbev.training.optim import build_optimizer, build_scheduler
+from polarbev.training.sampler import ResumableShardedSampler
+from polarbev.training.state import capture_rng_state, restore_rng_state, seed_everything
+
+LOGGER = logging.getLogger(__name__)
+
+CHECKPOINT_NAME = "last.pt"
+
+
+def build_model_config(cfg: TrainConfig) -> PolarBEVConfig:
+    """The preset named by ``cfg.preset`` with ``cfg.overrides`` applied section by section."""
+    data = preset(cfg.preset).to_dict()
+    for section, values in cfg.overrides.items():
+        if section not in data:
+            raise ValueError(f"unknown config section {section!r} in overrides; expected one of {sorted(data)}")
+        data[section].update(values)
+    return PolarBEVConfig.from_dict(data)
+
+
+def load_model(checkpoint: str | Path, device: str | torch.device = "cpu") -> PolarBEV:
+    """The model of a checkpoint written by :func:`train`, in eval mode on ``device``."""
+    state = load_checkpoint(checkpoint)
+    model = PolarBEV(PolarBEVConfig.from_dict(state["config"]))
+    model.load_state_dict(state["model"])
+    return model.to(device).eval()
+
+
+@dataclass
+class Position:
+    """Where the run stands: optimiser steps done and the data position of this rank."""
+
+    step: int = 0
+    epoch: int = 0
+    sample: int = 0
+
+
+@dataclass
+class Throughput:
+    """Samples per second over the recent steps (exponential average)."""
+
+    rate: float = 0.0
+    last: float = field(default_factory=time.monotonic)
+
+    def update(self, samples: int) -> float:
+        now = time.monotonic()
+        current = samples / max(now - self.last, 1e-9)
+        self.rate = current if self.rate == 0 else 0.9 * self.rate + 0.1 * current
+        self.last = now
+        return self.rate
+
+
+def training_batches(
+    loader: DataLoader, sampler: ResumableShardedSampler, position: Position
+) -> Iterator[dict[str, Any]]:
+    """Endless batches from ``position`` on; advances ``position.epoch`` / ``position.sample``."""
+    while True:
+        sampler.set_position(position.epoch, position.sample)
+        for batch in loader:
+            position.sample += len(batch["sample_token"])
+            yield batch
+        position.epoch += 1
+        position.sample = 0
+
+
+class Trainer:
+    """One training run of :class:`TrainConfig` in this process (one rank under ``torchrun``)."""
+
+    def __init__(self, cfg: TrainConfig, context: DistributedContext) -> None:
+        self.cfg = cfg
+        self.context = context
+        self.device = context.device
+        self.output_dir = Path(cfg.output_dir)
+        resume_state = load_checkpoint(cfg.resume) if cfg.resume else None
+        self.model_config = (
+            PolarBEVConfig.from_dict(resume_state["config"]) if resume_state else build_model_config(cfg)
+        )
+        seed_everything(cfg.seed + context.rank)
+        self.train_set, self.val_set, self.label_sets = build_datasets(cfg, self.model_config)
+        self.sampler = ResumableShardedSampler(len(self.train_set), context.rank, context.world_size, cfg.seed)
+        if len(self.sampler) < cfg.batch_size:
+            raise ValueError(
+                f"each process gets {len(self.sampler)} training samples, fewer than one batch of {cfg.batch_size}"
+            )
+        self.loader = DataLoader(
+            self.train_set,
+            batch_size=cfg.batch_size,
+            sampler=self.sampler,
+            num_workers=cfg.num_workers,
+            collate_fn=_collate(),
+            drop_last=True,
+            pin_memory=self.device.type == "cuda",
+        )
+        self.model = PolarBEV(self.model_config).to(self.device)
+        self.criterion = PolarBEVLoss().to(self.device)
+        self.wrapped = wrap_for_training(self.model, context)
+        self.parameters = [*self.wrapped.parameters(), *self.criterion.parameters()]
+        self.optimizer = build_optimizer(self.parameters, cfg.weight_decay)
+        self.scheduler = build_scheduler(self.optimizer, cfg.max_lr, cfg.steps)
+        self.scaler = torch.amp.GradScaler(self.device.type, enabled=cfg.precision == "fp16")
+        self.accumulate = cfg.accumulation_steps(context.world_size)
+        self.position = Position()
+        self.log = MetricsLog(self.output_dir / "metrics.jsonl")
+        self.last_validation: dict[str, dict[str, float]] = {}
+        if resume_state:
+            self._restore(resume_state)
+        elif context.is_main and self.log.path.exists():
+            self.log.path.unlink()
+
+    # -- checkpoints ---------------------------------------------------------------------
+
+    def _restore(self, state: dict[str, Any]) -> None:
+        if state["train"]["steps"] != self.cfg.steps:
+            raise ValueError(
+                f"the checkpoint's one-cycle schedule spans {state['train']['steps']} steps; resume with --steps "
+                f"{state['train']['steps']} (got {self.cfg.steps})"
+            )
+        self.model.load_state_dict(state["model"])
+        self.criterion.load_state_dict(state["criterion"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        self.scaler.load_state_dict(state["scaler"])
+        positions = state["positions"]
+        if len(positions) != self.context.world_size:
+            raise ValueError(
+                f"the checkpoint was written by {len(positions)} processes, this run has "
+                f"{self.context.world_size}; resume with the same number"
+            )
+        self.position = Position(state["step"], *positions[self.context.rank])
+        restore_rng_state(state["rng"][self.context.rank])
+        self.last_validation = state.get("validation", {})
+        if self.context.is_main:
+            self.log.truncate_after(self.position.step)
+        LOGGER.info("resumed from step %d", self.position.step)
+
+    def save(self) -> Path | None:
+        """Write ``last.pt`` (rank 0 only; every rank must call, for the state gathering)."""
+        position = [self.position.epoch, self.position.sample]
+        rng = capture_rng_state()
+        positions, rngs = [position], [rng]
+        if self.context.distributed:
+            positions = [None] * self.context.world_size
+            rngs = [None] * self.context.world_size
+            torch.distributed.all_gather_object(positions, position)
+            torch.distributed.all_gather_object(rngs, rng)
+        if not self.context.is_main:
+            return None
+        return save_checkpoint(
+            self.output_dir / CHECKPOINT_NAME,
+            {
+                "config": self.model_config.to_dict(),
+                "train": self.cfg.to_dict(),
+                "model": self.model.state_dict(),
+                "criterion": self.criterion.state_dict(),
+                "optimizer": self.optimizer.state_dict(),
+                "scheduler": self.scheduler.state_dict(),
+                "scaler": self.scaler.state_dict(),
+                "step": self.position.step,
+                "positions": positions,
+                "rng": rngs,
+                "validation": self.last_validation,
+            },
+        )
+
+    # -- steps -------------------------------------------------------------------------
+
+    def optimiser_step(self, batches: Iterator[dict[str, Any]]) -> dict[str, float]:
+        """Forward/backward ``accumulate`` batches, clip, step; returns the mean loss components."""
+        self.optimizer.zero_grad(set_to_none=True)
+        sums: dict[str, float] = {}
+        for micro in range(self.accumulate):
+            batch = move_batch(next(batches), self.device)
+            last = micro == self.accumulate - 1
+            sync = contextlib.nullcontext() if last or not self.context.distributed else self.wrapped.no_sync()
+            with sync:
+                with autocast(self.device, self.cfg.precision):
+                    outputs = self.wrapped(batch["images"], batch["lidar2img"])
+                loss, parts = self.criterion(outputs, batch["targets"]["train"])
+                if not torch.isfinite(loss):
+                    raise FloatingPointError(
+                        f"non-finite loss at step {self.position.step + 1}: "
+                        + ", ".join(f"{k}={v.item():.4g}" for k, v in parts.items())
+                    )
+                self.scaler.scale(loss / self.accumulate).backward()
+            for name, value in parts.items():
+                sums[name] = sums.get(name, 0.0) + value.item() / self.accumulate
+        self.scaler.unscale_(self.optimizer)
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.parameters, self.cfg.grad_clip)
+        self.scaler.step(self.optimizer)
+        self.scaler.update()
+        self.scheduler.step()
+        self.position.step += 1
+        sums["grad_norm"] = float(grad_norm)
+        sums["lr"] = self.scheduler.get_last_lr()[0]
+        return sums
+
+    def validate(self) -> dict[str, dict[str, float]]:
+        batches = evaluation_batches(self.val_set, self.context, self.cfg)
+        self.last_validation = evaluate(self.model, batches, self.label_sets, self.device, self.cfg.precision)
+        return self.last_validation
+
+    def run(self) -> dict[str, Any]:
+        cfg = self.cfg
+        samples_per_step = cfg.batch_size * self.accumulate * self.context.world_size
+        batches = training_batches(self.loader, self.sampler, self.position)
+        progress = tqdm(
+            total=cfg.steps,
+            initial=self.position.step,
+            desc="train",
+            disable=not (cfg.progress and self.context.is_main),
+        )
+        throughput = Throughput()
+        started = time.monotonic()
+        stopped = "finished"
+        try:
+            while self.position.step < cfg.steps:
+                if cfg.max_minutes is not None and time.monotonic() - started > 60 * cfg.max_minutes:
+                    stopped = "time limit"
+                    break
+                parts = self.optimiser_step(batches)
+                rate = throughput.update(samples_per_step)
+                step = self.position.step
+                progress.update(1)
+                progress.set_postfix(loss=f"{parts['total']:.3f}", samples_per_s=f"{rate:.1f}")
+                if step % cfg.log_every == 0 or step == cfg.steps:
+                    self._log({"step": step, "samples_per_s": rate, "elapsed_s": time.monotonic() - started, **parts})
+                if step % cfg.val_every == 0 or step == cfg.steps:
+                    self._log({"step": step, **_flatten(self.validate())})
+                if step % cfg.checkpoint_every == 0:
+                    self.save()
+        except KeyboardInterrupt:
+            progress.close()
+            path = self.save()
+            if self.context.is_main:
+                LOGGER.warning("interrupted at step %d; saved %s", self.position.step, path)
+            raise
+        progress.close()
+        if not self.last_validation or self.position.step % cfg.val_every:
+            self._log({"step": self.position.step, **_flatten(self.validate())})
+        checkpoint = self.save()
+        plot = self._plot()
+        return {
+            "step": self.position.step,
+            "stopped": stopped,
+            "elapsed_s": time.monotonic() - started,
+            "validation": self.last_validation,
+            "checkpoint": str(checkpoint) if checkpoint else None,
+            "log": str(self.log.path),
+            "plot": str(plot) if plot else None,
+        }
+
+    def _log(self, row: dict[str, Any]) -> None:
+        if self.context.is_main:
+            self.log.write(row)
+
+    def _plot(self) -> Path | None:
+        if not self.context.is_main:
+            return None
+        from polarbev.viz import plot_training_curves
+
+        return Path(plot_training_curves(self.log.rows(), self.output_dir / "training_curves.png"))
+
+
+def _flatten(results: dict[str, dict[str, float]]) -> dict[str, float]:
+    """``{"setting2/mask": {"iou": ...}}`` -> ``{"val/setting2/mask/iou": ...}`` (finite values only)."""
+    return {
+        f"val/{name}/{key}": value
+        for name, scores in results.items()
+        for key, value in scores.items()
+        if isinstance(value, float) and math.isfinite(value)
+    }
+
+
+def _collate():
+    from polarbev.data import collate
+
+    return collate
+
+
+def train(cfg: TrainConfig) -> dict[str, Any]:
+    """Train (or resume) one run; under ``torchrun`` every process calls this.
+
+    Returns the final step, why it stopped ("finished" / "time limit"), the validation scores,
+    and the paths of the checkpoint, metrics log and curve plot (None on ranks > 0).
+    """
+    context = init_distributed(cfg.device)
+    try:
+        return Trainer(cfg, context).run()
+    finally:
+        if context.distributed:
+            shutdown_distributed()
