@@ -1,0 +1,370 @@
+"""Write a synthetic dataset in the nuScenes format (``v1.0-mini``), readable by the devkit.
+
+Each scene (:mod:`polarbev.data.scene`) is rendered through the six-camera rig
+(:mod:`polarbev.data.rig`) at every 2 Hz keyframe: the world is frozen at the sample (lidar)
+time and each camera sees it from the ego pose at its own trigger time, which is recorded in
+its own ``ego_pose`` record, as in nuScenes. Visibility tokens come from the renderer's z-buffer:
+the fraction of an object's pixels, over all six cameras, that no nearer object hides.
+Scene names are the devkit's mini-split names, so ``create_splits_scenes()["mini_train"]`` and
+``["mini_val"]`` select the synthetic train and val scenes.
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from nuscenes.utils.geometry_utils import transform_matrix
+from nuscenes.utils.splits import create_splits_scenes
+from pyquaternion import Quaternion
+from tqdm import tqdm
+
+from polarbev.data.ground import drivable_mask, ground_texture
+from polarbev.data.lidar import lidar_sweep
+from polarbev.data.render import Rendered, SceneMesh, View, pose_mesh, render_view, texture_from_world
+from polarbev.data.rig import LIDAR_CHANNEL, LIDAR_ROTATION, LIDAR_TRANSLATION, RIG, CameraSpec
+from polarbev.data.scene import ScenePlan, plan_scene
+from polarbev.data.tables import Tokens, linked, static_tables, visibility_token, write_tables
+
+VERSION = "v1.0-mini"
+ANNOTATION_RADIUS = 75.0
+"""Objects within this many metres of the lidar are annotated (covers both BEV settings' corners)."""
+JPEG_QUALITY = 90
+
+
+def scene_names(num_scenes: int) -> list[str]:
+    """The first ``num_scenes`` of the devkit's mini scenes, val scenes interleaved (2nd and 7th) so
+    that any dataset of two or more scenes has both a train and a val split."""
+    splits = create_splits_scenes(verbose=False)
+    train, val = list(splits["mini_train"]), list(splits["mini_val"])
+    order = [train[0], val[0], *train[1:5], val[1], *train[5:]]
+    if not 1 <= num_scenes <= len(order):
+        raise ValueError(
+            f"num_scenes must be in 1..{len(order)}: the synthetic dataset is a {VERSION} dataset whose scene names "
+            f"must be the devkit's mini-split names ({len(train)} train + {len(val)} val) so that "
+            f"create_splits_scenes() splits it; got {num_scenes}. Use more samples_per_scene for a bigger dataset."
+        )
+    return order[:num_scenes]
+
+
+@dataclass(frozen=True)
+class CameraShot:
+    """One camera at one sample: its spec, trigger timestamp (us), ego pose at that time and view."""
+
+    spec: CameraSpec
+    timestamp: int
+    ego_translation: np.ndarray
+    ego_rotation: Quaternion
+    view: View
+
+
+def camera_shots(plan: ScenePlan, sample: int, width: int, height: int) -> list[CameraShot]:
+    """The six camera shots of ``sample`` in CAMERA_NAMES order."""
+    shots = []
+    for spec in RIG:
+        timestamp = plan.sample_time_us(sample) + spec.time_offset_us()
+        translation, rotation = plan.ego_pose(timestamp)
+        world_from_cam = transform_matrix(translation, rotation) @ transform_matrix(spec.translation, spec.rotation())
+        view = View(spec.intrinsics(width, height), np.linalg.inv(world_from_cam), width, height)
+        shots.append(CameraShot(spec, timestamp, translation, rotation, view))
+    return shots
+
+
+def render_sample(
+    plan: ScenePlan, mesh: SceneMesh, texture: np.ndarray, sample: int, width: int, height: int
+) -> list[Rendered]:
+    """Render the six cameras of ``sample`` (the world posed at the sample time)."""
+    state = pose_mesh(plan, mesh, plan.seconds(plan.sample_time_us(sample)))
+    world_to_texture = texture_from_world(plan)
+    return [
+        render_view(shot.view, state, texture, world_to_texture) for shot in camera_shots(plan, sample, width, height)
+    ]
+
+
+def file_name(plan: ScenePlan, channel: str, timestamp: int) -> str:
+    """Dataroot-relative path of a sample file, nuScenes style."""
+    extension = "pcd.bin" if channel == LIDAR_CHANNEL else "jpg"
+    return f"samples/{channel}/{log_name(plan)}__{channel}__{timestamp}.{extension}"
+
+
+def log_name(plan: ScenePlan) -> str:
+    return f"polarbev-synthetic-{plan.seed}-{plan.name}"
+
+
+def lidar_from_world(plan: ScenePlan, sample: int) -> np.ndarray:
+    translation, rotation = plan.ego_pose(plan.sample_time_us(sample))
+    world_from_lidar = transform_matrix(translation, rotation) @ transform_matrix(LIDAR_TRANSLATION, LIDAR_ROTATION)
+    return np.linalg.inv(world_from_lidar)
+
+
+@dataclass(frozen=True)
+class _Chunk:
+    """A worker's job: consecutive samples of one scene (the scene texture is built once per chunk)."""
+
+    plan: ScenePlan
+    samples: tuple[int, ...]
+    root: str
+    width: int
+    height: int
+    map_file: str | None
+
+
+def _run_chunk(chunk: _Chunk) -> list[tuple[int, int, np.ndarray, np.ndarray]]:
+    """Render, write images, lidar and (for the first chunk of a scene) the map; return per sample
+    (scene index, sample, visible fraction (K,), lidar points per object (K,))."""
+    cv2.setNumThreads(1)
+    plan, root = chunk.plan, Path(chunk.root)
+    if chunk.map_file is not None:
+        cv2.imwrite(str(root / chunk.map_file), drivable_mask(plan))
+    texture, mesh = ground_texture(plan), SceneMesh.build(plan)
+    sizes = np.array([obj.size for obj in plan.objects])
+    annotated = np.array([obj.annotated for obj in plan.objects])
+    results = []
+    for sample in chunk.samples:
+        renders = render_sample(plan, mesh, texture, sample, chunk.width, chunk.height)
+        visible = np.zeros(len(plan.objects) + 1, np.int64)
+        footprint = np.zeros(len(plan.objects) + 1, np.int64)
+        for shot, rendered in zip(camera_shots(plan, sample, chunk.width, chunk.height), renders, strict=True):
+            path = root / file_name(plan, shot.spec.channel, shot.timestamp)
+            cv2.imwrite(str(path), rendered.image[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+            visible += np.bincount(rendered.ids.ravel(), minlength=len(visible))
+            footprint[: len(rendered.footprint)] += rendered.footprint
+        fraction = visible[1:] / np.maximum(footprint[1:], 1)
+        centres, yaws = plan.object_boxes(plan.seconds(plan.sample_time_us(sample)))
+        rng = np.random.default_rng([plan.seed, plan.index, sample, 2])
+        points, counts = lidar_sweep(rng, lidar_from_world(plan, sample), centres, yaws, sizes, annotated)
+        points.tofile(root / file_name(plan, LIDAR_CHANNEL, plan.sample_time_us(sample)))
+        results.append((plan.index, sample, fraction, counts))
+    return results
+
+
+def _pose_record(token: str, timestamp: int, translation: np.ndarray, rotation: Quaternion) -> dict[str, Any]:
+    return {
+        "token": token,
+        "timestamp": timestamp,
+        "translation": [float(v) for v in translation],
+        "rotation": [float(v) for v in rotation.elements],
+    }
+
+
+def _scene_tables(
+    plan: ScenePlan,
+    results: dict[int, tuple[np.ndarray, np.ndarray]],
+    tokens: Tokens,
+    width: int,
+    height: int,
+    map_file: str,
+) -> dict[str, list[dict[str, Any]]]:
+    """All records of one scene (everything but the static tables)."""
+    key = plan.index
+    log = {
+        "token": tokens("log", key),
+        "logfile": log_name(plan),
+        "vehicle": "polarbev-sim",
+        "date_captured": "2018-08-01",
+        "location": "synthetic-town",
+    }
+    tables: dict[str, list[dict[str, Any]]] = {name: [] for name in ("calibrated_sensor", "ego_pose", "sample_data")}
+    calibrated = {}
+    for spec in RIG:
+        calibrated[spec.channel] = tokens("calibrated_sensor", key, spec.channel)
+        tables["calibrated_sensor"].append(
+            {
+                "token": calibrated[spec.channel],
+                "sensor_token": tokens("sensor", spec.channel),
+                "translation": list(spec.translation),
+                "rotation": [float(v) for v in spec.rotation().elements],
+                "camera_intrinsic": spec.intrinsics(width, height).tolist(),
+            }
+        )
+    calibrated[LIDAR_CHANNEL] = tokens("calibrated_sensor", key, LIDAR_CHANNEL)
+    tables["calibrated_sensor"].append(
+        {
+            "token": calibrated[LIDAR_CHANNEL],
+            "sensor_token": tokens("sensor", LIDAR_CHANNEL),
+            "translation": list(LIDAR_TRANSLATION),
+            "rotation": [float(v) for v in LIDAR_ROTATION.elements],
+            "camera_intrinsic": [],
+        }
+    )
+    samples = linked(
+        [
+            {
+                "token": tokens("sample", key, k),
+                "timestamp": plan.sample_time_us(k),
+                "scene_token": tokens("scene", key),
+            }
+            for k in range(plan.num_samples)
+        ]
+    )
+    channel_data: dict[str, list[dict[str, Any]]] = {spec.channel: [] for spec in RIG} | {LIDAR_CHANNEL: []}
+    tracks: dict[int, list[dict[str, Any]]] = {}
+    for k, sample in enumerate(samples):
+        shots = [
+            (shot.spec.channel, shot.timestamp, shot.ego_translation, shot.ego_rotation, width, height, "jpg")
+            for shot in camera_shots(plan, k, width, height)
+        ]
+        lidar_time = plan.sample_time_us(k)
+        shots.append((LIDAR_CHANNEL, lidar_time, *plan.ego_pose(lidar_time), 0, 0, "pcd"))
+        for channel, timestamp, translation, rotation, shot_width, shot_height, file_format in shots:
+            pose_token = tokens("ego_pose", key, k, channel)
+            tables["ego_pose"].append(_pose_record(pose_token, timestamp, translation, rotation))
+            channel_data[channel].append(
+                {
+                    "token": tokens("sample_data", key, k, channel),
+                    "sample_token": sample["token"],
+                    "ego_pose_token": pose_token,
+                    "calibrated_sensor_token": calibrated[channel],
+                    "timestamp": timestamp,
+                    "fileformat": file_format,
+                    "is_key_frame": True,
+                    "height": shot_height,
+                    "width": shot_width,
+                    "filename": file_name(plan, channel, timestamp),
+                }
+            )
+        fraction, lidar_counts = results[k]
+        centres, yaws = plan.object_boxes(plan.seconds(lidar_time))
+        ego_xy = plan.ego_pose(lidar_time)[0][:2]
+        near = np.linalg.norm(centres[:, :2] - ego_xy, axis=1) <= ANNOTATION_RADIUS
+        for index, obj in enumerate(plan.objects):
+            if not (obj.annotated and near[index]):
+                continue
+            rotation = Quaternion(axis=(0.0, 0.0, 1.0), angle=float(yaws[index]))
+            tracks.setdefault(index, []).append(
+                {
+                    "token": tokens("sample_annotation", key, k, index),
+                    "sample_token": sample["token"],
+                    "instance_token": tokens("instance", key, index),
+                    "visibility_token": visibility_token(float(fraction[index])),
+                    "attribute_tokens": [tokens("attribute", obj.attribute)] if obj.attribute else [],
+                    "translation": [float(v) for v in centres[index]],
+                    "size": list(obj.size),
+                    "rotation": [float(v) for v in rotation.elements],
+                    "num_lidar_pts": int(lidar_counts[index]),
+                    "num_radar_pts": 0,
+                }
+            )
+    for records in channel_data.values():
+        tables["sample_data"] += linked(records)
+    annotations, instances = [], []
+    for index, track in tracks.items():
+        annotations += linked(track)
+        instances.append(
+            {
+                "token": tokens("instance", key, index),
+                "category_token": tokens("category", plan.objects[index].category),
+                "nbr_annotations": len(track),
+                "first_annotation_token": track[0]["token"],
+                "last_annotation_token": track[-1]["token"],
+            }
+        )
+    layout = plan.layout
+    description = (
+        f"synthetic street, {layout.lanes} lane(s) each way, "
+        f"{'with' if layout.cross_s is not None else 'no'} cross street, ego {plan.ego_speed:.1f} m/s"
+    )
+    scene = {
+        "token": tokens("scene", key),
+        "log_token": log["token"],
+        "nbr_samples": plan.num_samples,
+        "first_sample_token": samples[0]["token"],
+        "last_sample_token": samples[-1]["token"],
+        "name": plan.name,
+        "description": description,
+    }
+    map_record = {
+        "category": "semantic_prior",
+        "token": tokens("map", key),
+        "filename": map_file,
+        "log_tokens": [log["token"]],
+    }
+    return tables | {
+        "log": [log],
+        "scene": [scene],
+        "sample": samples,
+        "sample_annotation": annotations,
+        "instance": instances,
+        "map": [map_record],
+    }
+
+
+def write_synthetic_dataset(
+    root: str | Path,
+    num_scenes: int = 10,
+    samples_per_scene: int = 40,
+    seed: int = 0,
+    image_size: tuple[int, int] = (1600, 900),
+    workers: int = 1,
+    progress: bool = True,
+) -> Path:
+    """Write a synthetic ``v1.0-mini`` dataset under ``root`` and return ``root``.
+
+    Args:
+        root: the dataroot to create (``root/v1.0-mini/*.json``, ``root/samples/<channel>/``, ``root/maps/``).
+        num_scenes: 1..10 (the devkit's mini-split scene names; see :func:`scene_names`).
+        samples_per_scene: keyframes per scene (2 Hz).
+        seed: fixes every random choice; the same arguments give byte-identical tables and images.
+        image_size: (width, height) of the camera images; intrinsics scale with the width.
+        workers: processes rendering in parallel (1 = in this process).
+        progress: show a tqdm progress bar on stderr.
+    """
+    width, height = (int(v) for v in image_size)
+    if width < 16 or height < 16:
+        raise ValueError(f"image_size must be (width, height) of at least 16 x 16 pixels, got {image_size}")
+    if samples_per_scene < 1 or workers < 1:
+        raise ValueError(f"samples_per_scene and workers must be >= 1, got {samples_per_scene}, {workers}")
+    root = Path(root)
+    plans = [plan_scene(i, name, samples_per_scene, seed) for i, name in enumerate(scene_names(num_scenes))]
+    tokens = Tokens(seed)
+    for channel in (*(spec.channel for spec in RIG), LIDAR_CHANNEL):
+        (root / "samples" / channel).mkdir(parents=True, exist_ok=True)
+    (root / "maps").mkdir(parents=True, exist_ok=True)
+    map_files = {plan.index: f"maps/{tokens('map', plan.index)}.png" for plan in plans}
+    total = num_scenes * samples_per_scene
+    splits = min(samples_per_scene, math.ceil(2 * workers / num_scenes)) if workers > 1 else 1
+    per_chunk = math.ceil(samples_per_scene / splits)
+    chunks = [
+        _Chunk(
+            plan,
+            tuple(range(start, min(start + per_chunk, samples_per_scene))),
+            str(root),
+            width,
+            height,
+            map_files[plan.index] if start == 0 else None,
+        )
+        for plan in plans
+        for start in range(0, samples_per_scene, per_chunk)
+    ]
+    results: dict[int, dict[int, tuple[np.ndarray, np.ndarray]]] = {plan.index: {} for plan in plans}
+    with tqdm(total=total, desc=f"synthetic {VERSION}", unit="sample", disable=not progress, file=sys.stderr) as bar:
+        if workers == 1:
+            outputs = map(_run_chunk, chunks)
+            pool = None
+        else:
+            method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
+            pool = multiprocessing.get_context(method).Pool(workers)
+            outputs = pool.imap_unordered(_run_chunk, chunks)
+        try:
+            for chunk_results in outputs:
+                for scene_index, sample, fraction, counts in chunk_results:
+                    results[scene_index][sample] = (fraction, counts)
+                bar.update(len(chunk_results))
+        finally:
+            if pool is not None:
+                pool.close()
+                pool.join()
+    tables = static_tables(tokens)
+    for plan in plans:
+        for name, records in _scene_tables(
+            plan, results[plan.index], tokens, width, height, map_files[plan.index]
+        ).items():
+            tables.setdefault(name, []).extend(records)
+    write_tables(root / VERSION, tables)
+    return root
