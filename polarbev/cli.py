@@ -13,6 +13,7 @@ import sys
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "params": ("polarbev.model.summary", "print the parameter count of a preset, part by part"),
+    "synthetic": ("polarbev.data.command", "write a synthetic nuScenes-format dataset"),
     "train": ("polarbev.training.train_command", "train on a nuScenes-format dataset (torchrun for several GPUs)"),
     "eval": ("polarbev.training.eval_command", "score a checkpoint: IoU and PQ/SQ/RQ, the paper's table rows"),
 }

@@ -1,0 +1,38 @@
+"""``polarbev synthetic OUT``: write a synthetic nuScenes-format dataset (see :mod:`polarbev.data.synthetic`)."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("root", help="dataroot to write (v1.0-mini/, samples/, maps/ are created inside)")
+    parser.add_argument("--scenes", type=int, default=10, help="number of scenes, 1..10 (default 10)")
+    parser.add_argument("--samples-per-scene", type=int, default=40, help="2 Hz keyframes per scene (default 40)")
+    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    parser.add_argument("--width", type=int, default=1600, help="camera image width in pixels (default 1600)")
+    parser.add_argument("--height", type=int, default=900, help="camera image height in pixels (default 900)")
+    parser.add_argument(
+        "--workers", type=int, default=os.cpu_count() or 1, help="rendering processes (default: all CPUs)"
+    )
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    from polarbev.data.synthetic import VERSION, write_synthetic_dataset
+
+    start = time.perf_counter()
+    root = write_synthetic_dataset(
+        args.root,
+        num_scenes=args.scenes,
+        samples_per_scene=args.samples_per_scene,
+        seed=args.seed,
+        image_size=(args.width, args.height),
+        workers=args.workers,
+        progress=not args.quiet,
+    )
+    samples = args.scenes * args.samples_per_scene
+    print(f"wrote {samples} samples ({VERSION}) to {root} in {time.perf_counter() - start:.1f} s")
+    return 0
