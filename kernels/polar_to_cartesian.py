@@ -171,4 +171,4 @@ def polar_to_cartesian_backward(
     rows = torch.arange(cells * 4, device=device) // 4
     by_cell = grad_out.reshape(maps, cells).t()  # (X*Y, B*C)
     grad = gather_by_key(keys.reshape(-1), rows, weights.reshape(-1), by_cell, num_angular * num_radial)
-    return grad.t().reshape(polar_shape)
+    return grad.t().contiguous().view(polar_shape)

@@ -68,6 +68,18 @@ def _(features, lidar2img, cells, heights, camera_weights, image_size):
     return features.new_empty((features.shape[0], cells.shape[0], features.shape[4]))
 
 
+def _reference_sample_grads(grad_out, features, lidar2img, cells, heights, camera_weights, image_size):
+    """(grad_features, grad_heights, grad_camera_weights or None) of the reference, by ``torch.func.vjp``."""
+    size = (int(image_size[0]), int(image_size[1]))
+
+    def forward(f: torch.Tensor, z: torch.Tensor, *w: torch.Tensor) -> torch.Tensor:
+        return reference.polar_sample(f, lidar2img, cells, z, *w, image_size=size)
+
+    differentiable = (features, heights) if camera_weights is None else (features, heights, camera_weights)
+    grads = torch.func.vjp(forward, *differentiable)[1](grad_out)
+    return grads if camera_weights is not None else (*grads, None)
+
+
 @torch.library.custom_op("polarbev::polar_sample_backward", mutates_args=())
 def polar_sample_backward_op(
     grad_out: torch.Tensor,
@@ -80,20 +92,16 @@ def polar_sample_backward_op(
     deterministic: bool,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Gradients of ``polar_sample`` to (features, heights, camera_weights or an empty tensor)."""
-    size = (int(image_size[0]), int(image_size[1]))
     if kernels_run_on(features):
         from polarbev.kernels.polar_sample import polar_sample_backward
 
-        grad_f, grad_z, grad_w = polar_sample_backward(
+        size = (int(image_size[0]), int(image_size[1]))
+        grads = polar_sample_backward(
             grad_out, features, lidar2img, cells, heights, camera_weights, size, deterministic=deterministic
         )
-        return grad_f, grad_z, _no_weights(features) if grad_w is None else grad_w
-
-    def forward(f: torch.Tensor, z: torch.Tensor, w: torch.Tensor | None) -> torch.Tensor:
-        return reference.polar_sample(f, lidar2img, cells, z, w, image_size=size)
-
-    _, vjp = torch.func.vjp(forward, features, heights, camera_weights)
-    grad_f, grad_z, grad_w = vjp(grad_out)
+    else:
+        grads = _reference_sample_grads(grad_out, features, lidar2img, cells, heights, camera_weights, image_size)
+    grad_f, grad_z, grad_w = grads
     return grad_f, grad_z, _no_weights(features) if grad_w is None else grad_w
 
 
@@ -111,9 +119,11 @@ def _polar_sample_setup(ctx, inputs, output) -> None:
 
 def _polar_sample_grad(ctx, grad_out):
     features, lidar2img, cells, heights, camera_weights = ctx.saved_tensors
-    grad_f, grad_z, grad_w = torch.ops.polarbev.polar_sample_backward(
-        grad_out, features, lidar2img, cells, heights, camera_weights, ctx.image_size, deterministic()
-    )
+    inputs = (grad_out, features, lidar2img, cells, heights, camera_weights, ctx.image_size)
+    if kernels_run_on(features):
+        grad_f, grad_z, grad_w = torch.ops.polarbev.polar_sample_backward(*inputs, deterministic())
+    else:
+        grad_f, grad_z, grad_w = _reference_sample_grads(*inputs)
     return grad_f, None, None, grad_z, None if camera_weights is None else grad_w, None
 
 
@@ -135,6 +145,13 @@ def _(polar, sample_indices):
     return polar.new_empty((polar.shape[0], polar.shape[1], sample_indices.shape[0], sample_indices.shape[1]))
 
 
+def _reference_resample_grad(grad_out, sample_indices, polar_shape, dtype):
+    """Polar gradient of the reference, by ``torch.func.vjp``."""
+    zeros = grad_out.new_zeros(tuple(int(size) for size in polar_shape), dtype=dtype)
+    _, vjp = torch.func.vjp(lambda polar: reference.polar_to_cartesian(polar, sample_indices), zeros)
+    return vjp(grad_out.to(dtype))[0]
+
+
 @torch.library.custom_op("polarbev::polar_to_cartesian_backward", mutates_args=())
 def polar_to_cartesian_backward_op(
     grad_out: torch.Tensor,
@@ -144,14 +161,12 @@ def polar_to_cartesian_backward_op(
     deterministic: bool,
 ) -> torch.Tensor:
     """Gradient of ``polar_to_cartesian`` to the (B, C, A, R) polar map, in ``dtype``."""
-    shape = tuple(int(size) for size in polar_shape)
     if kernels_run_on(grad_out) and dtype in KERNEL_DTYPES:
         from polarbev.kernels.polar_to_cartesian import polar_to_cartesian_backward
 
+        shape = tuple(int(size) for size in polar_shape)
         return polar_to_cartesian_backward(grad_out, sample_indices, shape, deterministic=deterministic).to(dtype)
-    zeros = grad_out.new_zeros(shape, dtype=dtype)
-    _, vjp = torch.func.vjp(lambda polar: reference.polar_to_cartesian(polar, sample_indices), zeros)
-    return vjp(grad_out.to(dtype))[0]
+    return _reference_resample_grad(grad_out, sample_indices, polar_shape, dtype)
 
 
 @polar_to_cartesian_backward_op.register_fake
@@ -168,9 +183,12 @@ def _polar_to_cartesian_setup(ctx, inputs, output) -> None:
 
 def _polar_to_cartesian_grad(ctx, grad_out):
     (sample_indices,) = ctx.saved_tensors
-    grad = torch.ops.polarbev.polar_to_cartesian_backward(
-        grad_out, sample_indices, ctx.polar_shape, ctx.dtype, deterministic()
-    )
+    if kernels_run_on(grad_out) and ctx.dtype in KERNEL_DTYPES:
+        grad = torch.ops.polarbev.polar_to_cartesian_backward(
+            grad_out, sample_indices, ctx.polar_shape, ctx.dtype, deterministic()
+        )
+    else:
+        grad = _reference_resample_grad(grad_out, sample_indices, ctx.polar_shape, ctx.dtype)
     return grad, None
 
 

@@ -1,0 +1,214 @@
+"""Random inputs for testing and benchmarking the fused ops, hard cases included.
+
+``polar_sample_case`` draws a camera rig, polar cells and heights such that the batch holds
+points behind cameras, outside the image, exactly on the image border (where the strict mask
+must say "invisible") and just inside it (where bilinear taps fall off the feature map). Away
+from those deliberate points no projection lies within rounding distance of a place where
+the sampled function or its height derivative jumps (the image border, integer feature
+coordinates): there a float32 kernel and a float64 reference may rightly disagree.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from polarbev.geometry import ring_rig_lidar2img
+from polarbev.reference.polar_sample import MIN_DEPTH, project_points
+
+
+@dataclass
+class PolarSampleCase:
+    """Inputs of ``polar_sample``; tensors float32 unless ``features`` was asked in another dtype.
+
+    features (B, N, Hf, Wf, C), lidar2img (B, N, 4, 4), cells (P, 2) metres, heights (B, P) metres,
+    camera_weights (B, P, N) or None, image_size (H, W) pixels.
+    """
+
+    features: torch.Tensor
+    lidar2img: torch.Tensor
+    cells: torch.Tensor
+    heights: torch.Tensor
+    camera_weights: torch.Tensor | None
+    image_size: tuple[int, int]
+
+    def args(self) -> tuple:
+        """Positional arguments of ``polar_sample`` (``image_size`` goes by keyword)."""
+        return self.features, self.lidar2img, self.cells, self.heights, self.camera_weights
+
+
+def exact_front_camera(image_size: tuple[int, int]) -> torch.Tensor:
+    """(4, 4) ``lidar2img`` of a camera at the origin looking along +x with a 90 degree field of view.
+
+    Its entries are small integers, so for integer points with x = W / 2 the projection is exact
+    in float32: ``u = W / 2 - y``, ``v = H / 2 - z``, ``depth = x``.
+    """
+    height, width = image_size
+    focal = width / 2
+    return torch.tensor(
+        [[width / 2, -focal, 0, 0], [height / 2, 0, -focal, 0], [1, 0, 0, 0], [0, 0, 0, 1]], dtype=torch.float32
+    )
+
+
+def border_points(image_size: tuple[int, int]) -> torch.Tensor:
+    """(K, 3) points (x, y, z) whose projections by :func:`exact_front_camera` are exact hard cases."""
+    height, width = image_size
+    x = width / 2
+    return torch.tensor(
+        [
+            [x, -x, 0],  # u = W: invisible
+            [x, x, 0],  # u = 0: invisible
+            [x, 0, -height / 2],  # v = H: invisible
+            [x, 0, height / 2],  # v = 0: invisible
+            [x, -x, height / 2],  # corner u = W, v = 0
+            [x, x - 0.25, 0],  # u = 0.25: taps off the left edge of the feature map
+            [x, -(x - 0.25), 0],  # u = W - 0.25: taps off the right edge
+            [x, 0, height / 2 - 0.25],  # v = 0.25
+            [x, 0, -(height / 2 - 0.25)],  # v = H - 0.25
+            [-x, 0, 0],  # behind the camera
+            [0, 3, 1],  # depth 0
+        ],
+        dtype=torch.float32,
+    )
+
+
+def _near_jump(case: PolarSampleCase, margin: float) -> torch.Tensor:
+    """(B, P) bool: a projection within ``margin`` of the image border or of an integer feature coordinate."""
+    height, width = case.image_size
+    feat_h, feat_w = case.features.shape[2:4]
+    u, v, depth = project_points(case.lidar2img.double(), case.cells.double(), case.heights.double())
+    fx, fy = u * feat_w / width - 0.5, v * feat_h / height - 0.5
+    near = torch.zeros_like(u, dtype=torch.bool)
+    for coord, limit in ((u, width), (v, height)):
+        near |= (coord.abs() < margin) | ((coord - limit).abs() < margin)
+    for coord in (fx, fy):
+        near |= (coord - coord.round()).abs() < margin
+    return ((depth > MIN_DEPTH) & near).any(dim=1)
+
+
+def polar_sample_case(
+    batch: int,
+    cameras: int,
+    feature_size: tuple[int, int],
+    channels: int,
+    points: int,
+    image_size: tuple[int, int],
+    *,
+    dtype: torch.dtype = torch.float32,
+    weights: bool = True,
+    hard_cases: bool = True,
+    generator: torch.Generator | None = None,
+    device: torch.device | str = "cpu",
+) -> PolarSampleCase:
+    """Draw a random ``polar_sample`` problem.
+
+    Cameras: a level ring rig with random yaw per batch element; with ``hard_cases``, camera 0
+    is :func:`exact_front_camera` and the first points are :func:`border_points`. Cells lie on
+    a random polar layout out to 40 m; heights are uniform in [-3, 3] m.
+    """
+    gen = generator if generator is not None else torch.Generator().manual_seed(0)
+    rigs = [
+        ring_rig_lidar2img(cameras, image_size, math.radians(80.0), first_yaw=float(torch.rand(1, generator=gen)) * 6)
+        for _ in range(batch)
+    ]
+    lidar2img = torch.stack(rigs)
+    radius = 0.5 + 39.5 * torch.rand(points, generator=gen)
+    angle = 2 * math.pi * torch.rand(points, generator=gen)
+    cells = torch.stack([radius * torch.cos(angle), radius * torch.sin(angle)], dim=-1)
+    heights = 6 * torch.rand(batch, points, generator=gen) - 3
+    special = 0
+    if hard_cases:
+        lidar2img[:, 0] = exact_front_camera(image_size)
+        fixed = border_points(image_size)[:points]
+        special = fixed.shape[0]
+        cells[:special] = fixed[:, :2]
+        heights[:, :special] = fixed[:, 2]
+    feat_h, feat_w = feature_size
+    case = PolarSampleCase(
+        features=torch.randn(batch, cameras, feat_h, feat_w, channels, generator=gen).to(dtype),
+        lidar2img=lidar2img,
+        cells=cells,
+        heights=heights,
+        camera_weights=torch.rand(batch, points, cameras, generator=gen) if weights else None,
+        image_size=image_size,
+    )
+    for _ in range(20):
+        redraw = _near_jump(case, margin=1e-3)
+        redraw[:, :special] = False
+        if not redraw.any():
+            break
+        case.heights[redraw] = 6 * torch.rand(int(redraw.sum()), generator=gen) - 3
+    moved = {name: getattr(case, name) for name in ("features", "lidar2img", "cells", "heights", "camera_weights")}
+    for name, tensor in moved.items():
+        setattr(case, name, None if tensor is None else tensor.to(device))
+    return case
+
+
+def polar_to_cartesian_case(
+    batch: int,
+    channels: int,
+    polar_size: tuple[int, int],
+    output_size: tuple[int, int],
+    *,
+    dtype: torch.dtype = torch.float32,
+    generator: torch.Generator | None = None,
+    device: torch.device | str = "cpu",
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """A random (B, C, A, R) polar map and (X, Y, 2) sample indices.
+
+    Angular indices span [-2A, 2A) (several wraps, negatives included); radial ones [-2, R + 2)
+    (beyond both clamps).
+    """
+    gen = generator if generator is not None else torch.Generator().manual_seed(0)
+    num_angular, num_radial = polar_size
+    polar = torch.randn(batch, channels, num_angular, num_radial, generator=gen).to(dtype)
+    angular = 4 * num_angular * torch.rand(*output_size, generator=gen) - 2 * num_angular
+    radial = (num_radial + 4) * torch.rand(*output_size, generator=gen) - 2
+    indices = torch.stack([angular, radial], dim=-1)
+    return polar.to(device), indices.to(device)
+
+
+def relative_error(out: torch.Tensor, ref: torch.Tensor) -> float:
+    """‖out − ref‖ / ‖ref‖ in float64 (NaN anywhere in ``out`` gives NaN)."""
+    out, ref = out.double().cpu(), ref.double().cpu()
+    return float((out - ref).norm() / ref.norm().clamp_min(1e-300))
+
+
+def polar_sample_outputs(
+    function, case: PolarSampleCase, grad_out: torch.Tensor, dtype: torch.dtype | None = None
+) -> dict[str, torch.Tensor]:
+    """Output and every input gradient of ``function`` (a ``polar_sample`` implementation) on ``case``.
+
+    The differentiable inputs (features, heights, camera weights) are cast to ``dtype`` when given
+    (float64 for a reference); ``grad_out`` (B, P, C) is the gradient of the output.
+
+    Returns:
+        {"out", "grad_features", "grad_heights", "grad_camera_weights" (when the case has weights)}.
+    """
+
+    def leaf(tensor: torch.Tensor) -> torch.Tensor:
+        return (tensor if dtype is None else tensor.to(dtype)).detach().requires_grad_()
+
+    features, heights = leaf(case.features), leaf(case.heights)
+    weights = None if case.camera_weights is None else leaf(case.camera_weights)
+    lidar2img, cells = (
+        (case.lidar2img, case.cells) if dtype is None else (case.lidar2img.to(dtype), case.cells.to(dtype))
+    )
+    out = function(features, lidar2img, cells, heights, weights, image_size=case.image_size)
+    out.backward(grad_out.to(out.dtype))
+    result = {"out": out.detach(), "grad_features": features.grad, "grad_heights": heights.grad}
+    if weights is not None:
+        result["grad_camera_weights"] = weights.grad
+    return result
+
+
+def polar_to_cartesian_outputs(
+    function, polar: torch.Tensor, indices: torch.Tensor, grad_out: torch.Tensor, dtype: torch.dtype | None = None
+) -> dict[str, torch.Tensor]:
+    """Output and polar gradient of ``function`` (a ``polar_to_cartesian`` implementation): {"out", "grad_polar"}."""
+    leaf = (polar if dtype is None else polar.to(dtype)).detach().requires_grad_()
+    out = function(leaf, indices if dtype is None else indices.to(dtype))
+    out.backward(grad_out.to(out.dtype))
+    return {"out": out.detach(), "grad_polar": leaf.grad}
