@@ -11,6 +11,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from pyquaternion import Quaternion
 
 from polarbev.config import ImageConfig
 
@@ -101,9 +102,13 @@ def pose_matrix(translation: np.ndarray, quaternion: np.ndarray) -> np.ndarray:
 
 
 def flat_pose_matrix(translation: np.ndarray, quaternion: np.ndarray) -> np.ndarray:
-    """(4, 4) ``world_from_bev``: the pose reduced to its translation and yaw (the BEV frame)."""
-    rotation = quaternion_matrices(np.asarray(quaternion))[0]
-    yaw = np.arctan2(rotation[1, 0], rotation[0, 0])
+    """(4, 4) ``world_from_bev``: the pose reduced to its translation and yaw (the BEV frame).
+
+    The yaw is pyquaternion's ``yaw_pitch_roll[0]``, the convention of the devkit's
+    ``use_flat_vehicle_coordinates`` and of FIERY; for ego poses (pitch and roll of a degree or two)
+    it differs from the heading of the ego x axis by a few thousandths of a degree.
+    """
+    yaw = Quaternion(np.asarray(quaternion, np.float64)).yaw_pitch_roll[0]
     matrix = np.eye(4)
     matrix[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
     matrix[:3, 3] = translation
