@@ -115,6 +115,7 @@ class Trainer:
             collate_fn=_collate(),
             drop_last=True,
             pin_memory=self.device.type == "cuda",
+            generator=torch.Generator().manual_seed(cfg.seed + context.rank),  # keeps the global RNG untouched
         )
         self.model = PolarBEV(self.model_config).to(self.device)
         self.criterion = PolarBEVLoss().to(self.device)
