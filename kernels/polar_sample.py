@@ -31,7 +31,6 @@ _CONFIGS = [
     triton.Config({"BLOCK_P": 32}, num_warps=4),
     triton.Config({"BLOCK_P": 16}, num_warps=2),
     triton.Config({"BLOCK_P": 64}, num_warps=4),
-    triton.Config({"BLOCK_P": 64}, num_warps=8),
     triton.Config({"BLOCK_P": 128}, num_warps=8),
 ]
 

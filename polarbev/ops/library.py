@@ -29,15 +29,15 @@ KERNEL_DTYPES = (torch.float32, torch.float16, torch.bfloat16)
 """Input dtypes the Triton kernels take (float32 accumulation); others use the reference."""
 
 
-def triton_available() -> bool:
-    """Whether triton can be imported (without importing it: kernels are compiled lazily)."""
-    return importlib.util.find_spec("triton") is not None
+TRITON_AVAILABLE = importlib.util.find_spec("triton") is not None
+"""Whether triton can be imported (found without importing it: kernels are defined lazily, so that
+``TRITON_INTERPRET`` may still be set after this module is imported)."""
 
 
 def kernels_run_on(tensor: torch.Tensor) -> bool:
     """Whether the Triton kernels can take ``tensor``: CUDA (or CPU in the interpreter), a kernel dtype."""
     on_device = tensor.is_cuda or (tensor.device.type == "cpu" and os.environ.get("TRITON_INTERPRET", "0") == "1")
-    return on_device and tensor.dtype in KERNEL_DTYPES and triton_available()
+    return on_device and tensor.dtype in KERNEL_DTYPES and TRITON_AVAILABLE
 
 
 def _no_weights(like: torch.Tensor) -> torch.Tensor:
