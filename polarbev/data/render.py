@@ -6,7 +6,7 @@ fx, fy, cx, cy by s. The ground is the scene texture warped by the ground-plane 
 with distance haze, the sky a vertical gradient, and objects are flat-shaded planar faces
 rasterised with an exact per-pixel depth test (the inverse depth of a plane is affine in the
 pixel coordinates). Alongside the RGB image comes an id buffer (object index + 1 per pixel,
-0 = ground/sky/buildings) and, per object, how many pixels it would cover unoccluded.
+0 = ground or sky) and, per object, how many pixels it would cover unoccluded.
 """
 
 from __future__ import annotations
@@ -55,7 +55,7 @@ class View:
 @dataclass(frozen=True)
 class Rendered:
     """One rendered view: ``image`` (H, W, 3) RGB uint8, ``ids`` (H, W) int32 (object index + 1,
-    0 elsewhere), ``footprint`` (K + 1,) int64 unoccluded pixel count per object id."""
+    0 for ground and sky), ``footprint`` (K + 1,) int64 pixels each object id would cover unoccluded."""
 
     image: np.ndarray
     ids: np.ndarray
@@ -108,13 +108,15 @@ class SceneMesh:
 @dataclass(frozen=True)
 class WorldState:
     """The mesh posed at one instant: world ``corners`` (F, 4, 3), ``normals`` (F, 3), shaded
-    ``colours`` (F, 3), ``owner`` (F,), and contact-shadow quads ``shadows`` (S, 4, 3)."""
+    ``colours`` (F, 3), ``owner`` (F,) object index, contact-shadow quads ``shadows`` (S, 4, 3)
+    and the scene's object count."""
 
     corners: np.ndarray
     normals: np.ndarray
     colours: np.ndarray
     owner: np.ndarray
     shadows: np.ndarray
+    num_objects: int
 
 
 def pose_mesh(plan: ScenePlan, mesh: SceneMesh, t: float) -> WorldState:
@@ -144,7 +146,7 @@ def pose_mesh(plan: ScenePlan, mesh: SceneMesh, t: float) -> WorldState:
     rot2 = rotations[mesh.shadowed][:, :2, :2]
     ground = np.einsum("sij,skj->ski", rot2, local) + bottoms[mesh.shadowed][:, None, :2]
     shadows = np.concatenate([ground, np.full((*ground.shape[:2], 1), 0.02)], axis=2)
-    return WorldState(corners, normals, colours, mesh.owner, shadows)
+    return WorldState(corners, normals, colours, mesh.owner, shadows, len(plan.objects))
 
 
 def _clip_near(polygon: np.ndarray) -> np.ndarray:
@@ -247,7 +249,7 @@ def render_view(view: View, state: WorldState, texture: np.ndarray, texture_from
     inverse_depth = np.zeros((height, width), np.float64)
     ids = np.zeros((height, width), np.int32)
     stamp = np.zeros((height, width), np.int32)
-    footprint = np.zeros(int(state.owner.max(initial=-1)) + 2, np.int64)
+    footprint = np.zeros(state.num_objects + 1, np.int64)
     K_inv = np.linalg.inv(K)
     for face in np.flatnonzero(keep):
         polygon = _clip_near(corners[face])

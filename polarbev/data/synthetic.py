@@ -87,6 +87,17 @@ def render_sample(
     ]
 
 
+def visible_fractions(renders: list[Rendered], num_objects: int) -> np.ndarray:
+    """(K,) fraction of each object's unoccluded pixels that are visible, summed over the views
+    (0 for objects no camera sees)."""
+    visible = np.zeros(num_objects + 1, np.int64)
+    footprint = np.zeros(num_objects + 1, np.int64)
+    for rendered in renders:
+        visible += np.bincount(rendered.ids.ravel(), minlength=num_objects + 1)
+        footprint += rendered.footprint
+    return visible[1:] / np.maximum(footprint[1:], 1)
+
+
 def file_name(plan: ScenePlan, channel: str, timestamp: int) -> str:
     """Dataroot-relative path of a sample file, nuScenes style."""
     extension = "pcd.bin" if channel == LIDAR_CHANNEL else "jpg"
@@ -128,14 +139,10 @@ def _run_chunk(chunk: _Chunk) -> list[tuple[int, int, np.ndarray, np.ndarray]]:
     results = []
     for sample in chunk.samples:
         renders = render_sample(plan, mesh, texture, sample, chunk.width, chunk.height)
-        visible = np.zeros(len(plan.objects) + 1, np.int64)
-        footprint = np.zeros(len(plan.objects) + 1, np.int64)
         for shot, rendered in zip(camera_shots(plan, sample, chunk.width, chunk.height), renders, strict=True):
             path = root / file_name(plan, shot.spec.channel, shot.timestamp)
             cv2.imwrite(str(path), rendered.image[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
-            visible += np.bincount(rendered.ids.ravel(), minlength=len(visible))
-            footprint[: len(rendered.footprint)] += rendered.footprint
-        fraction = visible[1:] / np.maximum(footprint[1:], 1)
+        fraction = visible_fractions(renders, len(plan.objects))
         centres, yaws = plan.object_boxes(plan.seconds(plan.sample_time_us(sample)))
         rng = np.random.default_rng([plan.seed, plan.index, sample, 2])
         points, counts = lidar_sweep(rng, lidar_from_world(plan, sample), centres, yaws, sizes, annotated)
