@@ -201,8 +201,8 @@ def test_visibility_comes_from_occlusion() -> None:
 
 def test_generation_is_reproducible_and_bounded(tmp_path: Path) -> None:
     first, second, other = (
-        write_synthetic_dataset(tmp_path / name, 1, 2, seed=seed, image_size=(160, 96), progress=False)
-        for name, seed in (("a", 3), ("b", 3), ("c", 4))
+        write_synthetic_dataset(tmp_path / name, 1, 2, seed=seed, image_size=(160, 96), workers=workers, progress=False)
+        for name, seed, workers in (("a", 3, 1), ("b", 3, 2), ("c", 4, 1))
     )
     for table in ("sample_annotation", "ego_pose", "sample_data"):
         assert (first / "v1.0-mini" / f"{table}.json").read_bytes() == (

@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from nuscenes.nuscenes import NuScenes
 from nuscenes.utils.splits import create_splits_scenes
 from torch.utils.data import Dataset
 
@@ -146,7 +147,8 @@ class NuScenesBEV(Dataset):
         dataroot: the nuScenes dataroot (holding ``<version>/``, ``samples/``, ``maps/``).
         version: e.g. ``"v1.0-trainval"`` or ``"v1.0-mini"``.
         split: a key of ``create_splits_scenes()``; for v1.0-mini "train"/"val" mean "mini_train"/"mini_val".
-        image: the network input size (see :mod:`polarbev.data.transforms`).
+        image: the network input size. Each image is resized from the size of its file (not from
+            ``image.original_width/height``): scale = width / file width, then the top rows are cropped.
         label_sets: name -> (grid, visibility mode); every sample carries targets for each.
             ``None`` means ``{"default": (SETTING2, "mask")}``.
         nusc: an already loaded ``NuScenes`` of this dataroot and version (it is not pickled).
@@ -163,7 +165,7 @@ class NuScenesBEV(Dataset):
         split: str = "train",
         image: ImageConfig = ImageConfig(),  # noqa: B008 (frozen dataclass)
         label_sets: LabelSets | None = None,
-        nusc: Any = None,
+        nusc: NuScenes | None = None,
     ) -> None:
         self.label_sets = dict(label_sets) if label_sets is not None else {"default": (SETTING2, "mask")}
         for name, (grid, mode) in self.label_sets.items():
@@ -174,8 +176,6 @@ class NuScenesBEV(Dataset):
         self.image = image
         if nusc is None:
             check_dataroot(dataroot, version)
-            from nuscenes.nuscenes import NuScenes
-
             nusc = NuScenes(version=version, dataroot=str(dataroot), verbose=False)
         elif nusc.version != version:
             raise ValueError(f"the given NuScenes object holds {nusc.version}, not the requested {version}")

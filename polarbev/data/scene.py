@@ -234,7 +234,9 @@ def _fill_line(
     return placed
 
 
-def _traffic(rng: np.random.Generator, layout: RoadLayout, ego_speed: float, duration: float, ego_lane: int):
+def _traffic(
+    rng: np.random.Generator, layout: RoadLayout, ego_speed: float, duration: float, ego_lane: int
+) -> list[SceneObject]:
     """Moving vehicles in every lane (the ego's lane moves at the ego's speed, keeping its gap),
     parked vehicles and bicycles in the parking strips, stopped cars on the cross street."""
     objects = []
@@ -282,7 +284,11 @@ def _traffic(rng: np.random.Generator, layout: RoadLayout, ego_speed: float, dur
     return objects
 
 
-def _clutter(rng: np.random.Generator, layout: RoadLayout, span: tuple[float, float]):
+def _never(s0: float, s1: float) -> bool:
+    return False
+
+
+def _clutter(rng: np.random.Generator, layout: RoadLayout, span: tuple[float, float]) -> list[SceneObject]:
     """Pedestrians in sidewalk strips (one speed and direction per strip), a construction zone of
     barriers and cones, and loose cones near the kerb."""
     objects = []
@@ -323,11 +329,7 @@ def _clutter(rng: np.random.Generator, layout: RoadLayout, span: tuple[float, fl
     return objects
 
 
-def _never(s0: float, s1: float) -> bool:
-    return False
-
-
-def _buildings(rng: np.random.Generator, layout: RoadLayout, span: tuple[float, float]):
+def _buildings(rng: np.random.Generator, layout: RoadLayout, span: tuple[float, float]) -> list[SceneObject]:
     """Unannotated building blocks behind the sidewalks (they occlude what is behind them)."""
     objects = []
     for side in (1, -1):

@@ -151,13 +151,84 @@ def _run_chunk(chunk: _Chunk) -> list[tuple[int, int, np.ndarray, np.ndarray]]:
     return results
 
 
-def _pose_record(token: str, timestamp: int, translation: np.ndarray, rotation: Quaternion) -> dict[str, Any]:
-    return {
-        "token": token,
-        "timestamp": timestamp,
-        "translation": [float(v) for v in translation],
-        "rotation": [float(v) for v in rotation.elements],
-    }
+def _calibration_records(plan: ScenePlan, tokens: Tokens, width: int, height: int) -> list[dict[str, Any]]:
+    """One calibrated_sensor record per sensor of the scene's log (camera intrinsics at the image size)."""
+    sensors = [
+        (spec.channel, spec.translation, spec.rotation(), spec.intrinsics(width, height).tolist()) for spec in RIG
+    ]
+    sensors.append((LIDAR_CHANNEL, LIDAR_TRANSLATION, LIDAR_ROTATION, []))
+    return [
+        {
+            "token": tokens("calibrated_sensor", plan.index, channel),
+            "sensor_token": tokens("sensor", channel),
+            "translation": list(translation),
+            "rotation": [float(v) for v in rotation.elements],
+            "camera_intrinsic": intrinsic,
+        }
+        for channel, translation, rotation, intrinsic in sensors
+    ]
+
+
+def _sensor_records(
+    plan: ScenePlan, tokens: Tokens, sample: int, width: int, height: int
+) -> list[tuple[dict[str, Any], dict[str, Any]]]:
+    """(ego_pose, sample_data) record pairs of one sample: six cameras, then the lidar (``prev``/``next``
+    are linked later, per channel)."""
+    shots = [
+        (shot.spec.channel, shot.timestamp, shot.ego_translation, shot.ego_rotation, width, height, "jpg")
+        for shot in camera_shots(plan, sample, width, height)
+    ]
+    lidar_time = plan.sample_time_us(sample)
+    shots.append((LIDAR_CHANNEL, lidar_time, *plan.ego_pose(lidar_time), 0, 0, "pcd"))
+    records = []
+    for channel, timestamp, translation, rotation, shot_width, shot_height, file_format in shots:
+        pose = {
+            "token": tokens("ego_pose", plan.index, sample, channel),
+            "timestamp": timestamp,
+            "translation": [float(v) for v in translation],
+            "rotation": [float(v) for v in rotation.elements],
+        }
+        data = {
+            "token": tokens("sample_data", plan.index, sample, channel),
+            "sample_token": tokens("sample", plan.index, sample),
+            "ego_pose_token": pose["token"],
+            "calibrated_sensor_token": tokens("calibrated_sensor", plan.index, channel),
+            "timestamp": timestamp,
+            "fileformat": file_format,
+            "is_key_frame": True,
+            "height": shot_height,
+            "width": shot_width,
+            "filename": file_name(plan, channel, timestamp),
+        }
+        records.append((pose, data))
+    return records
+
+
+def _annotation_records(
+    plan: ScenePlan, tokens: Tokens, sample: int, fraction: np.ndarray, lidar_counts: np.ndarray
+) -> dict[int, dict[str, Any]]:
+    """Object index -> sample_annotation record, for the objects within :data:`ANNOTATION_RADIUS`."""
+    lidar_time = plan.sample_time_us(sample)
+    centres, yaws = plan.object_boxes(plan.seconds(lidar_time))
+    near = np.linalg.norm(centres[:, :2] - plan.ego_pose(lidar_time)[0][:2], axis=1) <= ANNOTATION_RADIUS
+    records = {}
+    for index, obj in enumerate(plan.objects):
+        if not (obj.annotated and near[index]):
+            continue
+        rotation = Quaternion(axis=(0.0, 0.0, 1.0), angle=float(yaws[index]))
+        records[index] = {
+            "token": tokens("sample_annotation", plan.index, sample, index),
+            "sample_token": tokens("sample", plan.index, sample),
+            "instance_token": tokens("instance", plan.index, index),
+            "visibility_token": visibility_token(float(fraction[index])),
+            "attribute_tokens": [tokens("attribute", obj.attribute)] if obj.attribute else [],
+            "translation": [float(v) for v in centres[index]],
+            "size": list(obj.size),
+            "rotation": [float(v) for v in rotation.elements],
+            "num_lidar_pts": int(lidar_counts[index]),
+            "num_radar_pts": 0,
+        }
+    return records
 
 
 def _scene_tables(
@@ -168,7 +239,8 @@ def _scene_tables(
     height: int,
     map_file: str,
 ) -> dict[str, list[dict[str, Any]]]:
-    """All records of one scene (everything but the static tables)."""
+    """All records of one scene (everything but the static tables); ``results`` maps a sample to its
+    (visible fraction, lidar points) per object."""
     key = plan.index
     log = {
         "token": tokens("log", key),
@@ -177,29 +249,6 @@ def _scene_tables(
         "date_captured": "2018-08-01",
         "location": "synthetic-town",
     }
-    tables: dict[str, list[dict[str, Any]]] = {name: [] for name in ("calibrated_sensor", "ego_pose", "sample_data")}
-    calibrated = {}
-    for spec in RIG:
-        calibrated[spec.channel] = tokens("calibrated_sensor", key, spec.channel)
-        tables["calibrated_sensor"].append(
-            {
-                "token": calibrated[spec.channel],
-                "sensor_token": tokens("sensor", spec.channel),
-                "translation": list(spec.translation),
-                "rotation": [float(v) for v in spec.rotation().elements],
-                "camera_intrinsic": spec.intrinsics(width, height).tolist(),
-            }
-        )
-    calibrated[LIDAR_CHANNEL] = tokens("calibrated_sensor", key, LIDAR_CHANNEL)
-    tables["calibrated_sensor"].append(
-        {
-            "token": calibrated[LIDAR_CHANNEL],
-            "sensor_token": tokens("sensor", LIDAR_CHANNEL),
-            "translation": list(LIDAR_TRANSLATION),
-            "rotation": [float(v) for v in LIDAR_ROTATION.elements],
-            "camera_intrinsic": [],
-        }
-    )
     samples = linked(
         [
             {
@@ -210,68 +259,25 @@ def _scene_tables(
             for k in range(plan.num_samples)
         ]
     )
-    channel_data: dict[str, list[dict[str, Any]]] = {spec.channel: [] for spec in RIG} | {LIDAR_CHANNEL: []}
+    poses: list[dict[str, Any]] = []
+    channel_data: dict[str, list[dict[str, Any]]] = {}
     tracks: dict[int, list[dict[str, Any]]] = {}
-    for k, sample in enumerate(samples):
-        shots = [
-            (shot.spec.channel, shot.timestamp, shot.ego_translation, shot.ego_rotation, width, height, "jpg")
-            for shot in camera_shots(plan, k, width, height)
-        ]
-        lidar_time = plan.sample_time_us(k)
-        shots.append((LIDAR_CHANNEL, lidar_time, *plan.ego_pose(lidar_time), 0, 0, "pcd"))
-        for channel, timestamp, translation, rotation, shot_width, shot_height, file_format in shots:
-            pose_token = tokens("ego_pose", key, k, channel)
-            tables["ego_pose"].append(_pose_record(pose_token, timestamp, translation, rotation))
-            channel_data[channel].append(
-                {
-                    "token": tokens("sample_data", key, k, channel),
-                    "sample_token": sample["token"],
-                    "ego_pose_token": pose_token,
-                    "calibrated_sensor_token": calibrated[channel],
-                    "timestamp": timestamp,
-                    "fileformat": file_format,
-                    "is_key_frame": True,
-                    "height": shot_height,
-                    "width": shot_width,
-                    "filename": file_name(plan, channel, timestamp),
-                }
-            )
-        fraction, lidar_counts = results[k]
-        centres, yaws = plan.object_boxes(plan.seconds(lidar_time))
-        ego_xy = plan.ego_pose(lidar_time)[0][:2]
-        near = np.linalg.norm(centres[:, :2] - ego_xy, axis=1) <= ANNOTATION_RADIUS
-        for index, obj in enumerate(plan.objects):
-            if not (obj.annotated and near[index]):
-                continue
-            rotation = Quaternion(axis=(0.0, 0.0, 1.0), angle=float(yaws[index]))
-            tracks.setdefault(index, []).append(
-                {
-                    "token": tokens("sample_annotation", key, k, index),
-                    "sample_token": sample["token"],
-                    "instance_token": tokens("instance", key, index),
-                    "visibility_token": visibility_token(float(fraction[index])),
-                    "attribute_tokens": [tokens("attribute", obj.attribute)] if obj.attribute else [],
-                    "translation": [float(v) for v in centres[index]],
-                    "size": list(obj.size),
-                    "rotation": [float(v) for v in rotation.elements],
-                    "num_lidar_pts": int(lidar_counts[index]),
-                    "num_radar_pts": 0,
-                }
-            )
-    for records in channel_data.values():
-        tables["sample_data"] += linked(records)
-    annotations, instances = [], []
-    for index, track in tracks.items():
-        annotations += linked(track)
-        instances.append(
-            {
-                "token": tokens("instance", key, index),
-                "category_token": tokens("category", plan.objects[index].category),
-                "nbr_annotations": len(track),
-                "first_annotation_token": track[0]["token"],
-                "last_annotation_token": track[-1]["token"],
-            }
-        )
+    for k in range(plan.num_samples):
+        for pose, data in _sensor_records(plan, tokens, k, width, height):
+            poses.append(pose)
+            channel_data.setdefault(data["filename"].split("/")[1], []).append(data)
+        for index, record in _annotation_records(plan, tokens, k, *results[k]).items():
+            tracks.setdefault(index, []).append(record)
+    instances = [
+        {
+            "token": tokens("instance", key, index),
+            "category_token": tokens("category", plan.objects[index].category),
+            "nbr_annotations": len(track),
+            "first_annotation_token": track[0]["token"],
+            "last_annotation_token": track[-1]["token"],
+        }
+        for index, track in tracks.items()
+    ]
     layout = plan.layout
     description = (
         f"synthetic street, {layout.lanes} lane(s) each way, "
@@ -286,19 +292,23 @@ def _scene_tables(
         "name": plan.name,
         "description": description,
     }
-    map_record = {
-        "category": "semantic_prior",
-        "token": tokens("map", key),
-        "filename": map_file,
-        "log_tokens": [log["token"]],
-    }
-    return tables | {
+    return {
+        "calibrated_sensor": _calibration_records(plan, tokens, width, height),
+        "ego_pose": poses,
+        "sample_data": [record for records in channel_data.values() for record in linked(records)],
         "log": [log],
         "scene": [scene],
         "sample": samples,
-        "sample_annotation": annotations,
+        "sample_annotation": [record for track in tracks.values() for record in linked(track)],
         "instance": instances,
-        "map": [map_record],
+        "map": [
+            {
+                "category": "semantic_prior",
+                "token": tokens("map", key),
+                "filename": map_file,
+                "log_tokens": [log["token"]],
+            }
+        ],
     }
 
 
