@@ -38,7 +38,7 @@ ROTATION = 4
 
 
 def median_ms(fn: Callable[[], object]) -> float:
-    return float(do_bench(fn, warmup=50, rep=300, return_mode="median"))
+    return float(do_bench(fn, warmup=25, rep=150, return_mode="median"))
 
 
 def copy_bandwidth() -> float:

@@ -8,5 +8,5 @@ mkdir -p "$OUT"
 python -m pip install -q -e . --no-deps --no-build-isolation 2>&1 | tail -2
 nvidia-smi --query-gpu=name,driver_version,memory.total,clocks.max.sm --format=csv | tee "$OUT/env.txt"
 python -c "import torch, triton; print('torch', torch.__version__, 'cuda', torch.version.cuda, 'triton', triton.__version__)" | tee -a "$OUT/env.txt"
-python -m pytest -q -m gpu tests/test_kernels_gpu.py -p no:cacheprovider -W ignore 2>&1 | tee "$OUT/gpu_tests.log" | tail -25
-python bench/bench_ops.py --json "$OUT/bench_ops.json" --markdown "$OUT/bench_ops.md" 2>&1 | tee "$OUT/bench.log" | tail -30
+timeout 300 python -m pytest -q -m gpu tests/test_kernels_gpu.py -p no:cacheprovider -W ignore 2>&1 | tee "$OUT/gpu_tests.log" | tail -25
+timeout 240 python bench/bench_ops.py --json "$OUT/bench_ops.json" --markdown "$OUT/bench_ops.md" 2>&1 | tee "$OUT/bench.log" | tail -30

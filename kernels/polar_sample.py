@@ -434,7 +434,7 @@ def polar_sample_backward(
     grad_z = new_output((batch, points), heights.dtype, device)
     grad_w = None if camera_weights is None else new_output(tuple(camera_weights.shape), camera_weights.dtype, device)
     if deterministic:
-        grad_feat = torch.empty(0, dtype=torch.float32, device=device)
+        grad_feat = torch.zeros(1, dtype=torch.float32, device=device)  # unused; a real pointer for the launcher
         keys = torch.empty((batch, cameras, points, 4), dtype=torch.int32, device=device)
         tap_w = new_output((batch, cameras, points, 4), torch.float32, device)
     else:

@@ -29,12 +29,15 @@ _CONFIGS = [
 
 
 @triton.jit
-def _polar_taps(idx_ptr, offs_s, smask, A, R):
-    """Flat polar indices a * R + r and weights of the four taps of the output cells ``offs_s``."""
+def _polar_taps(idx_ptr, offs_s, smask, A, R, r_top):
+    """Flat polar indices a * R + r and weights of the four taps of the output cells ``offs_s``.
+
+    ``r_top`` = max(R - 2, 0) is the largest lower radial tap (a float, so no specialisation bites).
+    """
     angular = tl.load(idx_ptr + 2 * offs_s, mask=smask, other=0.0)
     radial = tl.minimum(tl.maximum(tl.load(idx_ptr + 2 * offs_s + 1, mask=smask, other=0.0), 0.0), R - 1.0)
     a_floor = tl.floor(angular)
-    r_floor = tl.minimum(tl.floor(radial), tl.maximum(R - 2, 0).to(tl.float32))
+    r_floor = tl.minimum(tl.floor(radial), r_top)
     wa = angular - a_floor
     wr = tl.minimum(tl.maximum(radial - r_floor, 0.0), 1.0)
     a0 = a_floor.to(tl.int32) % A
@@ -58,12 +61,12 @@ def _tile(offs_m, offs_s, M, S):
 @triton.autotune(configs=tuning_configs(_CONFIGS), key=["M", "S", "AR"])
 @triton.jit
 def _forward_kernel(
-    polar_ptr, idx_ptr, out_ptr, M, S, A, R, AR, BLOCK_M: tl.constexpr, BLOCK_S: tl.constexpr
+    polar_ptr, idx_ptr, out_ptr, M, S, A, R, AR, r_top, BLOCK_M: tl.constexpr, BLOCK_S: tl.constexpr
 ):  # fmt: skip
     """out[m, s] = sum of the four taps of polar[m] at cell s; grid (cdiv(S, BLOCK_S), cdiv(M, BLOCK_M))."""
     offs_s = tl.program_id(0) * BLOCK_S + tl.arange(0, BLOCK_S)
     offs_m = tl.program_id(1) * BLOCK_M + tl.arange(0, BLOCK_M)
-    k00, k01, k10, k11, w00, w01, w10, w11 = _polar_taps(idx_ptr, offs_s, offs_s < S, A, R)
+    k00, k01, k10, k11, w00, w01, w10, w11 = _polar_taps(idx_ptr, offs_s, offs_s < S, A, R, r_top)
     out_offs, mask = _tile(offs_m, offs_s, M, S)
     maps = polar_ptr + offs_m.to(tl.int64)[:, None] * AR
     acc = w00[None, :] * tl.load(maps + k00[None, :], mask=mask, other=0.0).to(tl.float32)
@@ -76,12 +79,12 @@ def _forward_kernel(
 @triton.autotune(configs=tuning_configs(_CONFIGS), key=["M", "S", "AR"], reset_to_zero=["grad_polar_ptr"])
 @triton.jit
 def _backward_kernel(
-    grad_ptr, idx_ptr, grad_polar_ptr, M, S, A, R, AR, BLOCK_M: tl.constexpr, BLOCK_S: tl.constexpr
+    grad_ptr, idx_ptr, grad_polar_ptr, M, S, A, R, AR, r_top, BLOCK_M: tl.constexpr, BLOCK_S: tl.constexpr
 ):  # fmt: skip
     """grad_polar[m, tap(s)] += weight(s) * grad[m, s] with float32 atomics; grid as the forward."""
     offs_s = tl.program_id(0) * BLOCK_S + tl.arange(0, BLOCK_S)
     offs_m = tl.program_id(1) * BLOCK_M + tl.arange(0, BLOCK_M)
-    k00, k01, k10, k11, w00, w01, w10, w11 = _polar_taps(idx_ptr, offs_s, offs_s < S, A, R)
+    k00, k01, k10, k11, w00, w01, w10, w11 = _polar_taps(idx_ptr, offs_s, offs_s < S, A, R, r_top)
     grad_offs, mask = _tile(offs_m, offs_s, M, S)
     g = tl.load(grad_ptr + grad_offs, mask=mask, other=0.0).to(tl.float32)
     maps = grad_polar_ptr + offs_m.to(tl.int64)[:, None] * AR
@@ -92,11 +95,11 @@ def _backward_kernel(
 
 
 @triton.jit
-def _taps_kernel(idx_ptr, keys_ptr, weights_ptr, S, A, R, BLOCK_S: tl.constexpr):
+def _taps_kernel(idx_ptr, keys_ptr, weights_ptr, S, A, R, r_top, BLOCK_S: tl.constexpr):
     """keys[s, t], weights[s, t]: the four taps of every output cell, for the deterministic backward."""
     offs_s = tl.program_id(0) * BLOCK_S + tl.arange(0, BLOCK_S)
     smask = offs_s < S
-    k00, k01, k10, k11, w00, w01, w10, w11 = _polar_taps(idx_ptr, offs_s, smask, A, R)
+    k00, k01, k10, k11, w00, w01, w10, w11 = _polar_taps(idx_ptr, offs_s, smask, A, R, r_top)
     tl.store(keys_ptr + 4 * offs_s, k00, mask=smask)
     tl.store(keys_ptr + 4 * offs_s + 1, k01, mask=smask)
     tl.store(keys_ptr + 4 * offs_s + 2, k10, mask=smask)
@@ -133,7 +136,7 @@ def polar_to_cartesian_forward(polar: torch.Tensor, sample_indices: torch.Tensor
     maps, cells = batch * channels, out_x * out_y
     _forward_kernel[_grid(maps, cells)](
         polar.contiguous(), sample_indices.to(torch.float32).contiguous(), out,
-        maps, cells, num_angular, num_radial, num_angular * num_radial,
+        maps, cells, num_angular, num_radial, num_angular * num_radial, float(max(num_radial - 2, 0)),
     )  # fmt: skip
     return out
 
@@ -161,13 +164,15 @@ def polar_to_cartesian_backward(
         grad = torch.zeros(polar_shape, dtype=torch.float32, device=device)
         if grad_out.numel() > 0:
             _backward_kernel[_grid(maps, cells)](
-                grad_out.contiguous(), indices, grad, maps, cells, num_angular, num_radial, num_angular * num_radial
-            )
+                grad_out.contiguous(), indices, grad, maps, cells, num_angular, num_radial, num_angular * num_radial,
+                float(max(num_radial - 2, 0)),
+            )  # fmt: skip
         return grad
     keys = torch.empty((cells, 4), dtype=torch.int32, device=device)
     weights = new_output((cells, 4), torch.float32, device)
     block_s = 256
-    _taps_kernel[(triton.cdiv(cells, block_s),)](indices, keys, weights, cells, num_angular, num_radial, block_s)
+    r_top = float(max(num_radial - 2, 0))
+    _taps_kernel[(triton.cdiv(cells, block_s),)](indices, keys, weights, cells, num_angular, num_radial, r_top, block_s)
     rows = torch.arange(cells * 4, device=device) // 4
     by_cell = grad_out.reshape(maps, cells).t()  # (X*Y, B*C)
     grad = gather_by_key(keys.reshape(-1), rows, weights.reshape(-1), by_cell, num_angular * num_radial)
