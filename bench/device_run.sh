@@ -6,6 +6,8 @@ export PYTHONUNBUFFERED=1
 OUT=${OUT:-bench_out}
 mkdir -p "$OUT"
 python -m pip install -q -e . --no-deps --no-build-isolation 2>&1 | tail -2
+# Without the editable install, map kernels/ to polarbev.kernels by a link (as pyproject does).
+python -c "import polarbev.kernels" 2>/dev/null || ln -s ../kernels polarbev/kernels
 nvidia-smi --query-gpu=name,driver_version,memory.total,clocks.max.sm --format=csv | tee "$OUT/env.txt"
 python -c "import torch, triton; print('torch', torch.__version__, 'cuda', torch.version.cuda, 'triton', triton.__version__)" | tee -a "$OUT/env.txt"
 timeout 300 python -m pytest -q -m gpu tests/test_kernels_gpu.py -p no:cacheprovider -W ignore 2>&1 | tee "$OUT/gpu_tests.log" | tail -25
