@@ -185,20 +185,28 @@ def _raster(uv: np.ndarray, width: int, height: int) -> tuple[tuple[int, int, in
     return (col0, row0, col1, row1), mask.astype(bool)
 
 
+def _sky_colours() -> np.ndarray:
+    """(256, 3) uint8 sky colour by elevation sin(angle) quantised to 1/255."""
+    elevation = (np.arange(256, dtype=np.float32) / 255.0)[:, None] ** 0.6
+    return np.round(SKY_HORIZON + (SKY_ZENITH - SKY_HORIZON) * elevation).astype(np.uint8)
+
+
+SKY_COLOURS = _sky_colours()
+
+
 def _background(view: View, texture: np.ndarray, texture_from_world: np.ndarray) -> np.ndarray:
-    """Sky and hazy textured ground (H, W, 3) float32."""
+    """Sky and hazy textured ground (H, W, 3) uint8."""
     K, width, height = view.intrinsics, view.width, view.height
     rotation, translation = view.cam_from_world[:3, :3], view.cam_from_world[:3, 3]
-    camera_centre = -rotation.T @ translation
+    camera_height = float((-rotation.T @ translation)[2])
     # World ray direction of pixel (u, v) is R^T K^-1 (u, v, 1): its z component is affine in (u, v).
-    ray_z = rotation.T[2] @ np.linalg.inv(K)
-    u = np.arange(width, dtype=np.float64) + 0.5
-    v = np.arange(height, dtype=np.float64) + 0.5
-    dz = (ray_z[0] * u[None, :] + ray_z[1] * v[:, None] + ray_z[2]).astype(np.float32)
-    norm = np.sqrt(((u[None, :] - K[0, 2]) / K[0, 0]) ** 2 + ((v[:, None] - K[1, 2]) / K[1, 1]) ** 2 + 1.0)
-    norm = norm.astype(np.float32)
-    elevation = np.clip(dz / norm, 0.0, 1.0)[..., None] ** 0.6
-    sky = SKY_HORIZON + (SKY_ZENITH - SKY_HORIZON) * elevation
+    ray_z = (rotation.T[2] @ np.linalg.inv(K)).astype(np.float32)
+    u = np.arange(width, dtype=np.float32) + 0.5
+    v = np.arange(height, dtype=np.float32) + 0.5
+    dz = ray_z[0] * u[None, :] + (ray_z[1] * v + ray_z[2])[:, None]
+    norm = np.sqrt(((u - K[0, 2]) / K[0, 0])[None, :] ** 2 + (((v - K[1, 2]) / K[1, 1]) ** 2 + 1.0)[:, None])
+    elevation = np.clip(dz / norm * 255.0, 0.0, 255.0).astype(np.uint8)
+    image = cv2.LUT(cv2.merge([elevation, elevation, elevation]), SKY_COLOURS[None])
     ground_from_world = np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 0, 1.0]])  # (x, y, 0, 1) <- (x, y, 1)
     image_from_world_ground = K @ view.cam_from_world[:3] @ ground_from_world.T
     image_from_texture = image_from_world_ground @ np.linalg.inv(texture_from_world)
@@ -210,12 +218,20 @@ def _background(view: View, texture: np.ndarray, texture_from_world: np.ndarray)
         (width, height),
         flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
         borderMode=cv2.BORDER_REPLICATE,
-    ).astype(np.float32)
-    on_ground = dz < -1e-6
-    distance = np.where(on_ground, camera_centre[2] / np.where(on_ground, -dz, 1.0) * norm, FAR)
-    fog = (1.0 - np.exp(-distance / HAZE_DISTANCE))[..., None]
-    ground = ground * (1.0 - fog) + HAZE * fog
-    return np.where(on_ground[..., None], ground, sky)
+    )
+    on_ground = (dz < -1e-6).astype(np.uint8)
+    distance = camera_height * norm / np.maximum(-dz, 1e-6)
+    clearness = np.exp(-distance / HAZE_DISTANCE).astype(np.float32)
+    haze = np.broadcast_to(HAZE.astype(np.uint8), ground.shape).copy()
+    ground = cv2.blendLinear(ground, haze, clearness, 1.0 - clearness)
+    cv2.copyTo(ground, on_ground, image)
+    return image
+
+
+def _darken(image: np.ndarray, shade: np.ndarray) -> np.ndarray:
+    """``image`` (H, W, 3) uint8 darkened by ``SHADOW_DARKENING * shade`` (H, W) in [0, 1]."""
+    weight = (1.0 - SHADOW_DARKENING * shade).astype(np.float32)
+    return cv2.blendLinear(image, np.zeros_like(image), weight, 1.0 - weight)
 
 
 def render_view(view: View, state: WorldState, texture: np.ndarray, texture_from_world: np.ndarray) -> Rendered:
@@ -231,8 +247,7 @@ def render_view(view: View, state: WorldState, texture: np.ndarray, texture_from
         if covered is not None:
             (c0, r0, c1, r1), mask = covered
             shade[r0:r1, c0:c1][mask] = 1.0
-    shade = cv2.GaussianBlur(shade, (0, 0), max(0.8, width / 1600))
-    image *= (1.0 - SHADOW_DARKENING * shade)[..., None]
+    image = _darken(image, cv2.GaussianBlur(shade, (0, 0), max(0.8, width / 1600)))
 
     corners = state.corners @ rotation.T + translation  # (F, 4, 3) camera frame
     normals = state.normals @ rotation.T
@@ -246,7 +261,7 @@ def render_view(view: View, state: WorldState, texture: np.ndarray, texture_from
     )
     keep &= ~(in_front & outside)
 
-    inverse_depth = np.zeros((height, width), np.float64)
+    inverse_depth = np.zeros((height, width), np.float32)
     ids = np.zeros((height, width), np.int32)
     stamp = np.zeros((height, width), np.int32)
     footprint = np.zeros(state.num_objects + 1, np.int64)
@@ -260,9 +275,9 @@ def render_view(view: View, state: WorldState, texture: np.ndarray, texture_from
             continue
         (c0, r0, c1, r1), mask = covered
         a, b, e = normals[face] @ K_inv / plane_offset[face]
-        cols = np.arange(c0, c1) + 0.5
-        rows = np.arange(r0, r1) + 0.5
-        face_inverse_depth = a * cols[None, :] + b * rows[:, None] + e
+        cols = np.arange(c0, c1, dtype=np.float32) + 0.5
+        rows = np.arange(r0, r1, dtype=np.float32) + 0.5
+        face_inverse_depth = np.float32(a) * cols[None, :] + (np.float32(b) * rows + np.float32(e))[:, None]
         oid = int(state.owner[face]) + 1
         stamp_region = stamp[r0:r1, c0:c1]
         new = mask & (stamp_region != oid)
@@ -274,8 +289,8 @@ def render_view(view: View, state: WorldState, texture: np.ndarray, texture_from
         ids[r0:r1, c0:c1][wins] = oid
         distance = float(np.linalg.norm(corners[face].mean(axis=0)))
         fog = 1.0 - math.exp(-distance / HAZE_DISTANCE)
-        image[r0:r1, c0:c1][wins] = state.colours[face] * (1.0 - fog) + HAZE * fog
-    return Rendered(np.clip(image, 0, 255).astype(np.uint8), ids, footprint)
+        image[r0:r1, c0:c1][wins] = np.round(state.colours[face] * (1.0 - fog) + HAZE * fog).astype(np.uint8)
+    return Rendered(image, ids, footprint)
 
 
 def texture_from_world(plan: ScenePlan) -> np.ndarray:
