@@ -16,6 +16,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "synthetic": ("polarbev.data.command", "write a synthetic nuScenes-format dataset"),
     "train": ("polarbev.training.train_command", "train on a nuScenes-format dataset (torchrun for several GPUs)"),
     "eval": ("polarbev.training.eval_command", "score a checkpoint: IoU and PQ/SQ/RQ, the paper's table rows"),
+    "export": ("polarbev.export_command", "export a model to ONNX (reference path) and torch.export, checked"),
+    "demo": ("polarbev.demo", "train briefly on synthetic data (or load a checkpoint) and draw the paper's figure"),
 }
 """Sub-command name -> (module, one-line help)."""
 

@@ -1,0 +1,73 @@
+"""``polarbev export``: ONNX (reference path, dynamic batch) and ``torch.export`` of a model,
+with an onnxruntime-vs-PyTorch check."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+import torch
+
+from polarbev.config import PRESETS, preset
+
+LOGGER = logging.getLogger(__name__)
+
+CHECK_ATOL = 1e-3
+"""Largest accepted max-abs difference between onnxruntime and PyTorch outputs (fp32)."""
+CHECK_MIN_IOU = 0.99
+"""Smallest accepted IoU between the onnxruntime and PyTorch segmentation argmax maps."""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from polarbev.export import DEFAULT_OPSET
+
+    source = parser.add_mutually_exclusive_group()
+    source.add_argument("--checkpoint", help="a checkpoint written by `polarbev train` (default: a fresh model)")
+    source.add_argument("--preset", default="default", choices=sorted(PRESETS), help="config of a fresh model")
+    parser.add_argument("--output", default="polarbev.onnx", help="ONNX file to write (default: %(default)s)")
+    parser.add_argument("--exporter", default="dynamo", choices=("dynamo", "torchscript"), help="ONNX exporter")
+    parser.add_argument("--opset", type=int, default=DEFAULT_OPSET, help="ONNX opset >= 16 (default: %(default)s)")
+    parser.add_argument("--torch-export", metavar="PT2", help="also write a torch.export program (.pt2) here")
+    parser.add_argument(
+        "--device", default="cpu", help="device of the torch.export trace (cuda: fused ops as custom ops)"
+    )
+    parser.add_argument("--no-check", action="store_true", help="skip the onnxruntime-vs-PyTorch comparison")
+
+
+def run(args: argparse.Namespace) -> int:
+    from polarbev.export import (
+        OnnxPolarBEV,
+        compare_onnx,
+        custom_ops_in,
+        example_inputs,
+        export_onnx,
+        export_program,
+        input_shapes,
+    )
+
+    if args.checkpoint:
+        from polarbev.training import load_model
+
+        model = load_model(args.checkpoint)
+    else:
+        from polarbev.model import PolarBEV
+
+        model = PolarBEV(preset(args.preset)).eval()
+    path = export_onnx(model, args.output, opset=args.opset, exporter=args.exporter)
+    print(f"wrote {path} (opset {args.opset}, {args.exporter} exporter), inputs {input_shapes(model.config)}")
+    status = 0
+    if not args.no_check:
+        report = compare_onnx(model, OnnxPolarBEV(path), *example_inputs(model.config, batch=3, seed=1))
+        worst = max(value for key, value in report.items() if key.startswith("max_abs_"))
+        print("onnxruntime vs PyTorch (batch 3): " + ", ".join(f"{key} {value:.3g}" for key, value in report.items()))
+        if worst > CHECK_ATOL or report["segmentation_iou"] < CHECK_MIN_IOU:
+            print(f"check FAILED: need max abs difference <= {CHECK_ATOL} and IoU >= {CHECK_MIN_IOU}")
+            status = 1
+    if args.torch_export:
+        device = torch.device(args.device)
+        program = export_program(model.to(device), example_inputs(model.config, device=device))
+        torch.export.save(program, args.torch_export)
+        ops = sorted(custom_ops_in(program)) or "none (reference path)"
+        print(f"wrote {Path(args.torch_export)} (torch.export on {device}; polarbev custom ops: {ops})")
+    return status

@@ -1,0 +1,102 @@
+"""ONNX export (both exporters) checked with onnxruntime, shape validation, and torch.export."""
+
+import pytest
+import torch
+
+from polarbev import PolarBEV, preset
+from polarbev.export import (
+    FlatOutputs,
+    OnnxPolarBEV,
+    compare_onnx,
+    custom_ops_in,
+    example_inputs,
+    export_onnx,
+    export_program,
+    forced_backend,
+)
+
+MAX_ABS_DIFF = 1e-3
+"""fp32 bound on |onnxruntime - PyTorch| for every output (measured: about 1e-5)."""
+
+
+@pytest.fixture(scope="module")
+def model():
+    """The tiny model, its segmentation bias set so that about half the cells are vehicles (so the
+    IoU between the two argmax maps is not trivially 1 on empty maps)."""
+    torch.manual_seed(0)
+    model = PolarBEV(preset("tiny")).eval()
+    with torch.no_grad():
+        logits = FlatOutputs(model)(*example_inputs(model.config, batch=2, seed=1))[0]
+        model.heads.segmentation[-1].bias[1] -= (logits[:, 1] - logits[:, 0]).median()
+    return model
+
+
+def check_against_pytorch(model, runner, batches):
+    for batch in batches:
+        images, lidar2img = example_inputs(model.config, batch=batch, seed=batch)
+        report = compare_onnx(model, runner, images, lidar2img)
+        print(batch, report)
+        assert max(value for key, value in report.items() if key.startswith("max_abs")) < MAX_ABS_DIFF
+        assert report["segmentation_iou"] >= 0.99
+        vehicles = runner(images, lidar2img)["segmentation"].argmax(1).mean()
+        assert 0.05 < vehicles < 0.95, "the check must compare non-trivial maps"
+
+
+@pytest.fixture(scope="module")
+def runner(model, tmp_path_factory):
+    """The tiny model exported by the default (dynamo) exporter, in onnxruntime."""
+    return OnnxPolarBEV(export_onnx(model, tmp_path_factory.mktemp("onnx") / "tiny.onnx"))
+
+
+def test_onnx_matches_pytorch_for_any_batch(model, runner):
+    assert runner.config == model.config
+    assert runner.input_shapes["images"][1:] == (6, 3, 64, 128)
+    check_against_pytorch(model, runner, (1, 3))
+
+
+def test_wrong_input_shapes_are_rejected_with_the_expected_shape(model, runner, tmp_path):
+    with pytest.raises(ValueError, match=r"\(B, N, 3, 64, 128\)"):
+        export_onnx(model, tmp_path / "bad.onnx", example=(torch.zeros(2, 6, 3, 60, 128), torch.zeros(2, 6, 4, 4)))
+    with pytest.raises(ValueError, match="batch of at least 2"):
+        export_program(model, example_inputs(model.config, batch=1))
+    images, lidar2img = example_inputs(model.config, batch=2)
+    with pytest.raises(ValueError, match=r"images must be \(B, 6, 3, 64, 128\) .* got \(2, 6, 3, 128, 64\)"):
+        runner(images.transpose(-1, -2), lidar2img)
+    with pytest.raises(ValueError, match=r"lidar2img must be \(B, 6, 4, 4\) .* got \(2, 5, 4, 4\)"):
+        runner(images, lidar2img[:, :5])
+    with pytest.raises(ValueError, match="batch mismatch"):
+        runner(images, lidar2img[:1])
+    with pytest.raises(ValueError, match="float32"):
+        runner(images.double(), lidar2img)
+
+
+def test_torch_export_runs_any_batch_and_keeps_the_fused_ops_as_custom_ops(model, monkeypatch, tmp_path):
+    """On CPU the reference path exports to aten ops. Where the kernels dispatch (CUDA; on CPU the
+    Triton interpreter stands in while tracing) the graph calls torch.ops.polarbev.*, which survive
+    save/load and, run on CPU, execute their reference implementation."""
+    images, lidar2img = example_inputs(model.config, batch=3, seed=4)
+    with torch.no_grad():
+        expected = FlatOutputs(model)(images, lidar2img)
+    reference_program = export_program(model)
+    assert custom_ops_in(reference_program) == set()
+    pytest.importorskip("triton")
+    monkeypatch.setenv("TRITON_INTERPRET", "1")
+    with forced_backend("triton"):
+        fused_program = export_program(model)
+    monkeypatch.delenv("TRITON_INTERPRET")
+    assert custom_ops_in(fused_program) == {"polarbev::polar_sample", "polarbev::polar_to_cartesian"}
+    torch.export.save(fused_program, tmp_path / "tiny.pt2")
+    for program in (reference_program, torch.export.load(tmp_path / "tiny.pt2")):
+        with torch.no_grad():
+            got = program.module()(images, lidar2img)
+        for a, b in zip(got, expected, strict=True):
+            torch.testing.assert_close(a, b)
+
+
+def test_export_command_with_the_torchscript_exporter_passes_its_check(tmp_path, capsys):
+    from polarbev.cli import main
+
+    onnx_path = tmp_path / "cli.onnx"
+    assert main(["export", "--preset", "tiny", "--output", str(onnx_path), "--exporter", "torchscript"]) == 0
+    printed = capsys.readouterr().out
+    assert "segmentation_iou" in printed and onnx_path.is_file()
