@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from polarbev.config import BEVGridConfig, VisibilityMode
+from polarbev.data.transforms import footprint_corners
 
 IGNORE = 255
 """Ignore value of ``segmentation`` ("ignore" mode), ``offset`` and ``visibility``."""
@@ -65,15 +66,8 @@ class BEVBoxes:
     ) -> BEVBoxes:
         """Boxes from centres (M, 2) metres, (length, width) (M, 2) metres and yaws (M,) radians (the
         length runs along the heading)."""
-        centres = np.asarray(centres, np.float64).reshape(-1, 2)
-        half = np.asarray(lengths_widths, np.float64).reshape(-1, 2) / 2
-        yaws = np.asarray(yaws, np.float64).reshape(-1)
-        signs = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]], np.float64)
-        local = signs[None] * half[:, None, :]
-        cos, sin = np.cos(yaws)[:, None], np.sin(yaws)[:, None]
-        x = centres[:, None, 0] + cos * local[..., 0] - sin * local[..., 1]
-        y = centres[:, None, 1] + sin * local[..., 0] + cos * local[..., 1]
-        return cls(np.stack([x, y], -1), tuple(categories), np.asarray(visibility, np.int64).reshape(-1))
+        footprints = footprint_corners(centres, lengths_widths, yaws)
+        return cls(footprints, tuple(categories), np.asarray(visibility, np.int64).reshape(-1))
 
 
 def footprint_cells(footprint: np.ndarray, grid: BEVGridConfig) -> tuple[np.ndarray, np.ndarray]:

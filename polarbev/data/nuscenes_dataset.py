@@ -25,6 +25,7 @@ from polarbev.data.labels import VISIBILITY_MODES, BEVBoxes, rasterise
 from polarbev.data.rig import LIDAR_CHANNEL
 from polarbev.data.tables import TABLE_NAMES
 from polarbev.data.transforms import (
+    FOOTPRINT_SIGNS,
     adjust_intrinsics,
     flat_pose_matrix,
     lidar2img,
@@ -94,11 +95,10 @@ def _annotation_boxes(nusc: Any, sample: dict[str, Any], bev_from_world: np.ndar
     centres = np.array([record["translation"] for record in records], np.float64)
     width, length, height = np.array([record["size"] for record in records], np.float64).T
     rotations = quaternion_matrices(np.array([record["rotation"] for record in records]))
-    signs = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]], np.float64)
     local = np.stack(
         [
-            signs[None, :, 0] * length[:, None] / 2,
-            signs[None, :, 1] * width[:, None] / 2,
+            FOOTPRINT_SIGNS[None, :, 0] * length[:, None] / 2,
+            FOOTPRINT_SIGNS[None, :, 1] * width[:, None] / 2,
             np.broadcast_to(-height[:, None] / 2, (len(records), 4)),
         ],
         axis=-1,

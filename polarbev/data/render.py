@@ -20,6 +20,7 @@ import numpy as np
 from polarbev.data.ground import texture_from_road
 from polarbev.data.scene import ScenePlan
 from polarbev.data.shapes import FACES, object_parts
+from polarbev.data.transforms import footprint_corners
 
 NEAR = 0.1
 """Near clipping plane, metres along the optical axis."""
@@ -140,11 +141,8 @@ def pose_mesh(plan: ScenePlan, mesh: SceneMesh, t: float) -> WorldState:
     light = AMBIENT + DIFFUSE * np.clip(normals @ sun, 0.0, None)
     colours = np.clip(mesh.colours * light[:, None].astype(np.float32), 0, 255)
     sizes = np.array([obj.size for obj in plan.objects]).reshape(-1, 3)
-    half = np.stack([sizes[:, 1] / 2 + 0.15, sizes[:, 0] / 2 + 0.15], axis=1)[mesh.shadowed]
-    signs = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]], np.float64)
-    local = signs[None] * half[:, None, :]
-    rot2 = rotations[mesh.shadowed][:, :2, :2]
-    ground = np.einsum("sij,skj->ski", rot2, local) + bottoms[mesh.shadowed][:, None, :2]
+    lengths_widths = sizes[mesh.shadowed][:, [1, 0]] + 0.3
+    ground = footprint_corners(bottoms[mesh.shadowed, :2], lengths_widths, yaws[mesh.shadowed])
     shadows = np.concatenate([ground, np.full((*ground.shape[:2], 1), 0.02)], axis=2)
     return WorldState(corners, normals, colours, mesh.owner, shadows, len(plan.objects))
 

@@ -113,3 +113,20 @@ def flat_pose_matrix(translation: np.ndarray, quaternion: np.ndarray) -> np.ndar
     matrix[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
     matrix[:3, 3] = translation
     return matrix
+
+
+FOOTPRINT_SIGNS = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]], np.float64)
+"""(length, width) half-extent signs of a box footprint's corners, in order around the box:
+front-left, rear-left, rear-right, front-right."""
+
+
+def footprint_corners(centres: np.ndarray, lengths_widths: np.ndarray, yaws: np.ndarray) -> np.ndarray:
+    """Footprint corners (M, 4, 2) of boxes with ground centres (M, 2), (length, width) (M, 2) and
+    yaws (M,) radians; the length runs along the heading. Units follow the inputs."""
+    centres = np.asarray(centres, np.float64).reshape(-1, 2)
+    local = FOOTPRINT_SIGNS[None] * np.asarray(lengths_widths, np.float64).reshape(-1, 1, 2) / 2
+    yaws = np.asarray(yaws, np.float64).reshape(-1, 1)
+    cos, sin = np.cos(yaws), np.sin(yaws)
+    x = centres[:, None, 0] + cos * local[..., 0] - sin * local[..., 1]
+    y = centres[:, None, 1] + sin * local[..., 0] + cos * local[..., 1]
+    return np.stack([x, y], -1)
