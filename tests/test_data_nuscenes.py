@@ -272,12 +272,14 @@ def test_dataloader_with_worker_processes(train_set: NuScenesBEV) -> None:
     assert batch["targets"]["cvt"]["segmentation"].dtype == torch.int64
 
 
-def test_dataloader_uses_a_distributed_sampler_when_initialised(train_set: NuScenesBEV) -> None:
+def test_dataloader_uses_a_distributed_sampler_when_initialised(train_set: NuScenesBEV, tmp_path: Path) -> None:
     import torch.distributed as dist
     from torch.utils.data import DistributedSampler
 
     assert not isinstance(make_dataloader(train_set, 2, True, 0, distributed=True).sampler, DistributedSampler)
-    dist.init_process_group("gloo", init_method="tcp://127.0.0.1:29517", rank=0, world_size=1)
+    if dist.is_initialized():
+        pytest.skip("another test left a process group initialised")
+    dist.init_process_group("gloo", init_method=f"file://{tmp_path / 'rendezvous'}", rank=0, world_size=1)
     try:
         loader = make_dataloader(train_set, 2, True, 0, distributed=True, seed=1)
         assert isinstance(loader.sampler, DistributedSampler) and len(loader) == math.ceil(len(train_set) / 2)
