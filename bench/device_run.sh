@@ -10,5 +10,5 @@ python -m pip install -q -e . --no-deps --no-build-isolation 2>&1 | tail -2
 python -c "import polarbev.kernels" 2>/dev/null || ln -s ../kernels polarbev/kernels
 nvidia-smi --query-gpu=name,driver_version,memory.total,clocks.max.sm --format=csv | tee "$OUT/env.txt"
 python -c "import torch, triton; print('torch', torch.__version__, 'cuda', torch.version.cuda, 'triton', triton.__version__)" | tee -a "$OUT/env.txt"
-timeout 300 python -m pytest -q -m gpu tests/test_kernels_gpu.py -p no:cacheprovider -W ignore 2>&1 | tee "$OUT/gpu_tests.log" | tail -25
-timeout 240 python bench/bench_ops.py --json "$OUT/bench_ops.json" --markdown "$OUT/bench_ops.md" 2>&1 | tee "$OUT/bench.log" | tail -30
+timeout ${TEST_TIMEOUT:-300} python -m pytest -q -m gpu tests/test_kernels_gpu.py -k "${TEST_FILTER:-not nothing}" -p no:cacheprovider -W ignore 2>&1 | tee "$OUT/gpu_tests.log" | tail -25
+timeout ${BENCH_TIMEOUT:-240} python bench/bench_ops.py --json "$OUT/bench_ops.json" --markdown "$OUT/bench_ops.md" 2>&1 | tee "$OUT/bench.log" | tail -30
