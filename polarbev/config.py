@@ -147,7 +147,8 @@ class ModelConfig:
         decomposed_embedding: PED, angle + radius queries (False: one embedding per cell).
         learned_camera_weights: sigmoid camera weights (False: plain masked sum).
         auxiliary_heads: a segmentation head after every iteration before the last.
-        pretrained_encoder: path to a local EfficientNet-B4 ImageNet state dict, or None.
+        pretrained_encoder: path to a local EfficientNet ImageNet state dict, or None.
+        encoder_name: the ``efficientnet-pytorch`` variant (B4 in the paper).
     """
 
     feature_channels: int = 64
@@ -309,8 +310,9 @@ def auxiliary_heads(config: PolarBEVConfig | None = None, enabled: bool = True) 
 
 
 def tiny(config: PolarBEVConfig | None = None) -> PolarBEVConfig:
-    """A small model for CPU checks and the demo: 64x128 inputs, 32-channel features,
-    a 64 x 24 polar grid on a 40 m x 40 m area at 0.5 m (80 x 80 cells), T = 2.
+    """A small model for CPU checks and the demo: 64x128 inputs, an EfficientNet-B0 encoder
+    (cut at stride 16 like B4), 32-channel features, a 64 x 24 polar grid on a 40 m x 40 m area
+    at 0.5 m (80 x 80 cells), T = 2.
 
     It keeps every part of the architecture; only sizes shrink.
     """
@@ -320,7 +322,7 @@ def tiny(config: PolarBEVConfig | None = None) -> PolarBEVConfig:
         bev=BEVGridConfig(x_range=(-20.0, 20.0), y_range=(-20.0, 20.0), resolution=0.5),
         grid=PolarGridConfig("polar", num_angular=64, num_radial=24),
         image=ImageConfig(height=64, width=128),
-        model=replace(config.model, feature_channels=32),
+        model=replace(config.model, feature_channels=32, encoder_name="efficientnet-b0"),
     )
 
 

@@ -12,8 +12,26 @@ from torch import nn
 
 LOGGER = logging.getLogger(__name__)
 
-LAST_BLOCK = 21
-"""Index of the last EfficientNet-B4 block kept (end of the 160-channel, stride-16 stage)."""
+
+def block_stride(block: nn.Module) -> int:
+    """The spatial stride of one EfficientNet MBConv block."""
+    stride = block._block_args.stride
+    return int(stride[0] if isinstance(stride, (list, tuple)) else stride)
+
+
+def stride16_cut(blocks: list[nn.Module]) -> tuple[int, int]:
+    """(index of the last stride-8 block, index of the last stride-16 block) of an EfficientNet.
+
+    The stem has stride 2; for EfficientNet-B4 these are blocks 9 (56 channels) and 21 (160).
+    """
+    reduction = 2
+    last = {}
+    for index, block in enumerate(blocks):
+        reduction *= block_stride(block)
+        last[reduction] = index
+    if 8 not in last or 16 not in last:
+        raise ValueError("the EfficientNet variant has no stride-8 and stride-16 stages")
+    return last[8], last[16]
 
 _DROPPED_PREFIXES = ("_conv_head.", "_bn1.", "_fc.", "_avg_pooling.", "_dropout.")
 
@@ -30,8 +48,8 @@ class ConvBNReLU(nn.Sequential):
 
 
 class ImageEncoder(nn.Module):
-    """EfficientNet-B4 blocks 0..21; the stride-16 map is upsampled x2, concatenated with the
-    stride-8 map, fused by two 3x3 conv-BN-ReLU layers and projected to ``out_channels``.
+    """EfficientNet blocks up to the end of the stride-16 stage (0..21 for B4); the stride-16 map
+    is upsampled x2, concatenated with the stride-8 map, fused by two 3x3 conv-BN-ReLU layers and projected to ``out_channels``.
 
     Input (B, 3, H, W) normalised images; output (B, out_channels, H/8, W/8).
     """
@@ -43,8 +61,10 @@ class ImageEncoder(nn.Module):
         self.total_blocks = len(backbone._blocks)
         self.drop_connect_rate = backbone._global_params.drop_connect_rate or 0.0
         self.stem = nn.Sequential(backbone._conv_stem, backbone._bn0, backbone._swish)
-        self.blocks = nn.ModuleList(list(backbone._blocks)[: LAST_BLOCK + 1])
-        stride8_channels, stride16_channels = self._endpoint_channels()
+        last_stride8, self.last_block = stride16_cut(list(backbone._blocks))
+        self.blocks = nn.ModuleList(list(backbone._blocks)[: self.last_block + 1])
+        stride8_channels = self.blocks[last_stride8]._block_args.output_filters
+        stride16_channels = self.blocks[-1]._block_args.output_filters
         self.fuse = nn.Sequential(
             ConvBNReLU(stride8_channels + stride16_channels, 128),
             ConvBNReLU(128, 128),
@@ -55,22 +75,10 @@ class ImageEncoder(nn.Module):
         else:
             LOGGER.warning("no pretrained encoder weights given: the EfficientNet backbone starts from random init")
 
-    def _endpoint_channels(self) -> tuple[int, int]:
-        """Output channels of the last stride-8 block and of the last kept block."""
-        strides = [block._block_args.stride for block in self.blocks]
-        reductions = 1  # the stem has stride 2
-        stride8_channels = 0
-        for block, stride in zip(self.blocks, strides, strict=True):
-            stride_value = stride[0] if isinstance(stride, (list, tuple)) else stride
-            reductions += stride_value == 2
-            if reductions == 3:
-                stride8_channels = block._block_args.output_filters
-        return stride8_channels, self.blocks[-1]._block_args.output_filters
-
     def load_backbone(self, path: str | Path) -> None:
         """Load ImageNet weights of the full EfficientNet (its own key names) from a local file.
 
-        Keys of the removed head and of blocks past :data:`LAST_BLOCK` are ignored; a missing key
+        Keys of the removed head and of the blocks past the stride-16 stage are ignored; a missing key
         of a kept layer raises ``ValueError``.
         """
         path = Path(path)
@@ -90,7 +98,7 @@ class ImageEncoder(nn.Module):
                 continue
             if key.startswith("_blocks."):
                 index = int(key.split(".")[1])
-                if index > LAST_BLOCK:
+                if index > self.last_block:
                     continue
                 renamed["blocks." + key[len("_blocks.") :]] = value
             elif key.startswith("_conv_stem."):
