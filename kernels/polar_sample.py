@@ -25,13 +25,21 @@ from .segment_gather import gather_by_key
 
 _MIN_DEPTH = tl.constexpr(MIN_DEPTH)
 
-# BLOCK_P points x BLOCK_C (= next power of two of C) channels per program. Small point blocks keep
-# the four tap tiles in registers at C = 64; the tuner picks per (N, C, dtype).
-_CONFIGS = [
+# BLOCK_P points x BLOCK_C (= next power of two of C) channels per program; the tuner picks per
+# (N, C, dtype). Candidates chosen from the sm_90 resource report (bench/compile_report.py): at C = 64
+# they fit the register file without spilling (the backward holds g and four tap tiles at once, so
+# it takes fewer points per warp than the forward).
+_FORWARD_CONFIGS = [
     triton.Config({"BLOCK_P": 32}, num_warps=4),
     triton.Config({"BLOCK_P": 16}, num_warps=2),
     triton.Config({"BLOCK_P": 64}, num_warps=4),
     triton.Config({"BLOCK_P": 128}, num_warps=8),
+]
+_BACKWARD_CONFIGS = [
+    triton.Config({"BLOCK_P": 32}, num_warps=4),
+    triton.Config({"BLOCK_P": 16}, num_warps=2),
+    triton.Config({"BLOCK_P": 32}, num_warps=8),
+    triton.Config({"BLOCK_P": 64}, num_warps=8),
 ]
 
 
@@ -136,7 +144,7 @@ def _scatter_tap(
         tl.store(tapw_ptr + entry, tl.where(ok, tap_w, 0.0), mask=pmask)
 
 
-@triton.autotune(configs=tuning_configs(_CONFIGS), key=["N", "C"])
+@triton.autotune(configs=tuning_configs(_FORWARD_CONFIGS), key=["N", "C"])
 @triton.jit
 def _forward_kernel(
     feat_ptr,
@@ -182,7 +190,7 @@ def _forward_kernel(
     tl.store(out_ptrs, acc.to(out_ptr.dtype.element_ty), mask=pmask[:, None] & cmask[None, :])
 
 
-@triton.autotune(configs=tuning_configs(_CONFIGS), key=["N", "C", "ATOMIC"], reset_to_zero=["gfeat_ptr"])
+@triton.autotune(configs=tuning_configs(_BACKWARD_CONFIGS), key=["N", "C", "ATOMIC"], reset_to_zero=["gfeat_ptr"])
 @triton.jit
 def _backward_kernel(
     grad_ptr,
