@@ -125,16 +125,21 @@ def test_non_finite_calibration_is_rejected(tiny_model):
 def test_pretrained_weights_load_from_a_local_file(tmp_path, caplog):
     from efficientnet_pytorch import EfficientNet
 
-    source = EfficientNet.from_name("efficientnet-b4")
-    path = tmp_path / "efficientnet-b4.pth"
+    config = cfg.tiny()
+    source = EfficientNet.from_name(config.model.encoder_name)
+    path = tmp_path / "efficientnet.pth"
     torch.save(source.state_dict(), path)
     with caplog.at_level(logging.INFO, logger="polarbev"):
-        model = PolarBEV(cfg.with_model(cfg.tiny(), pretrained_encoder=str(path)))
+        model = PolarBEV(cfg.with_model(config, pretrained_encoder=str(path)))
     assert "loaded pretrained encoder weights" in caplog.text
-    torch.testing.assert_close(model.image_encoder.stem[0].weight, source._conv_stem.weight)
-    torch.testing.assert_close(
-        model.image_encoder.blocks[21]._project_conv.weight, source._blocks[21]._project_conv.weight
-    )
+    encoder = model.image_encoder
+    torch.testing.assert_close(encoder.stem[0].weight, source._conv_stem.weight)
+    last = encoder.last_block
+    torch.testing.assert_close(encoder.blocks[last]._project_conv.weight, source._blocks[last]._project_conv.weight)
+    other = tmp_path / "b4.pth"
+    torch.save(EfficientNet.from_name("efficientnet-b4").state_dict(), other)
+    with pytest.raises(ValueError, match=r"b4\.pth (lacks|does not fit)"):
+        PolarBEV(cfg.with_model(config, pretrained_encoder=str(other)))
 
 
 def test_missing_pretrained_path_and_random_init_warning(tmp_path, caplog):

@@ -33,6 +33,7 @@ def stride16_cut(blocks: list[nn.Module]) -> tuple[int, int]:
         raise ValueError("the EfficientNet variant has no stride-8 and stride-16 stages")
     return last[8], last[16]
 
+
 _DROPPED_PREFIXES = ("_conv_head.", "_bn1.", "_fc.", "_avg_pooling.", "_dropout.")
 
 
@@ -49,13 +50,15 @@ class ConvBNReLU(nn.Sequential):
 
 class ImageEncoder(nn.Module):
     """EfficientNet blocks up to the end of the stride-16 stage (0..21 for B4); the stride-16 map
-    is upsampled x2, concatenated with the stride-8 map, fused by two 3x3 conv-BN-ReLU layers and projected to ``out_channels``.
+    is upsampled x2, concatenated with the stride-8 map, fused by two 3x3 conv-BN-ReLU layers and
+    projected to ``out_channels``.
 
     Input (B, 3, H, W) normalised images; output (B, out_channels, H/8, W/8).
     """
 
     def __init__(self, out_channels: int = 64, pretrained: str | None = None, name: str = "efficientnet-b4") -> None:
         super().__init__()
+        self.name = name
         backbone = EfficientNet.from_name(name)
         backbone.set_swish(memory_efficient=False)  # plain x*sigmoid(x): traceable and exportable
         self.total_blocks = len(backbone._blocks)
@@ -109,7 +112,10 @@ class ImageEncoder(nn.Module):
         missing = sorted(own - set(renamed))
         if missing:
             raise ValueError(f"{path} lacks {len(missing)} backbone weights, e.g. {missing[:3]}")
-        self.load_state_dict(renamed, strict=False)
+        try:
+            self.load_state_dict(renamed, strict=False)
+        except RuntimeError as error:
+            raise ValueError(f"{path} does not fit this encoder ({self.name}): {error}") from error
         LOGGER.info("loaded pretrained encoder weights from %s", path)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
