@@ -111,25 +111,9 @@ def _load_tap(cam_ptr, iy, ix, ok, Wf, C, offs_c, cmask):
 
 @triton.jit
 def _scatter_tap(
-    gfeat_ptr,
-    keys_ptr,
-    tapw_ptr,
-    cam,
-    entry,
-    iy,
-    ix,
-    ok,
-    tap_w,
-    g,
-    pmask,
-    Hf,
-    Wf,
-    C,
-    num_pixels,
-    offs_c,
-    cmask,
+    gfeat_ptr, keys_ptr, tapw_ptr, cam, entry, iy, ix, ok, tap_w, g, pmask, Hf, Wf, C, num_pixels, offs_c, cmask,
     ATOMIC: tl.constexpr,
-):
+):  # fmt: skip
     """Route ``tap_w * g`` to feature pixel (iy, ix) of camera ``cam``.
 
     ATOMIC: float32 atomic add into ``gfeat`` (B*N*Hf*Wf, C). Otherwise: store the tap's flat pixel
@@ -147,25 +131,9 @@ def _scatter_tap(
 @triton.autotune(configs=tuning_configs(_FORWARD_CONFIGS), key=["N", "C"])
 @triton.jit
 def _forward_kernel(
-    feat_ptr,
-    l2i_ptr,
-    cells_ptr,
-    z_ptr,
-    cw_ptr,
-    out_ptr,
-    P,
-    N,
-    Hf,
-    Wf,
-    C,
-    img_h,
-    img_w,
-    sx,
-    sy,
-    HAS_WEIGHTS: tl.constexpr,
-    BLOCK_P: tl.constexpr,
-    BLOCK_C: tl.constexpr,
-):
+    feat_ptr, l2i_ptr, cells_ptr, z_ptr, cw_ptr, out_ptr, P, N, Hf, Wf, C, img_h, img_w, sx, sy,
+    HAS_WEIGHTS: tl.constexpr, BLOCK_P: tl.constexpr, BLOCK_C: tl.constexpr,
+):  # fmt: skip
     """out[b, p, :] = sum_n w[b, p, n] * mask * bilinear(features[b, n], fx, fy); grid (cdiv(P, BLOCK_P), B)."""
     b = tl.program_id(1)
     offs_p = tl.program_id(0) * BLOCK_P + tl.arange(0, BLOCK_P)
@@ -193,32 +161,10 @@ def _forward_kernel(
 @triton.autotune(configs=tuning_configs(_BACKWARD_CONFIGS), key=["N", "C", "ATOMIC"], reset_to_zero=["gfeat_ptr"])
 @triton.jit
 def _backward_kernel(
-    grad_ptr,
-    feat_ptr,
-    l2i_ptr,
-    cells_ptr,
-    z_ptr,
-    cw_ptr,
-    gfeat_ptr,
-    gz_ptr,
-    gcw_ptr,
-    keys_ptr,
-    tapw_ptr,
-    P,
-    N,
-    Hf,
-    Wf,
-    C,
-    num_pixels,
-    img_h,
-    img_w,
-    sx,
-    sy,
-    HAS_WEIGHTS: tl.constexpr,
-    ATOMIC: tl.constexpr,
-    BLOCK_P: tl.constexpr,
-    BLOCK_C: tl.constexpr,
-):
+    grad_ptr, feat_ptr, l2i_ptr, cells_ptr, z_ptr, cw_ptr, gfeat_ptr, gz_ptr, gcw_ptr, keys_ptr, tapw_ptr,
+    P, N, Hf, Wf, C, num_pixels, img_h, img_w, sx, sy,
+    HAS_WEIGHTS: tl.constexpr, ATOMIC: tl.constexpr, BLOCK_P: tl.constexpr, BLOCK_C: tl.constexpr,
+):  # fmt: skip
     """Gradients of :func:`_forward_kernel` for ``BLOCK_P`` points; grid (cdiv(P, BLOCK_P), B).
 
     Per camera: the four tap tiles give four dot products with the output gradient g [BLOCK_P, C],
@@ -261,86 +207,16 @@ def _backward_kernel(
         d_dfy = (1 - ax) * (d10 - d00) + ax * (d11 - d01)
         grad_z += w * (d_dfx * dfx_dz + d_dfy * dfy_dz)
         entry = ((cam * P).to(tl.int64) + offs_p) * 4
-        _scatter_tap(
-            gfeat_ptr,
-            keys_ptr,
-            tapw_ptr,
-            cam,
-            entry,
-            y0,
-            x0,
-            ok00,
-            w * w00,
-            g,
-            pmask,
-            Hf,
-            Wf,
-            C,
-            num_pixels,
-            offs_c,
-            cmask,
-            ATOMIC,
-        )
-        _scatter_tap(
-            gfeat_ptr,
-            keys_ptr,
-            tapw_ptr,
-            cam,
-            entry + 1,
-            y0,
-            x0 + 1,
-            ok01,
-            w * w01,
-            g,
-            pmask,
-            Hf,
-            Wf,
-            C,
-            num_pixels,
-            offs_c,
-            cmask,
-            ATOMIC,
-        )
-        _scatter_tap(
-            gfeat_ptr,
-            keys_ptr,
-            tapw_ptr,
-            cam,
-            entry + 2,
-            y0 + 1,
-            x0,
-            ok10,
-            w * w10,
-            g,
-            pmask,
-            Hf,
-            Wf,
-            C,
-            num_pixels,
-            offs_c,
-            cmask,
-            ATOMIC,
-        )
-        _scatter_tap(
-            gfeat_ptr,
-            keys_ptr,
-            tapw_ptr,
-            cam,
-            entry + 3,
-            y0 + 1,
-            x0 + 1,
-            ok11,
-            w * w11,
-            g,
-            pmask,
-            Hf,
-            Wf,
-            C,
-            num_pixels,
-            offs_c,
-            cmask,
-            ATOMIC,
-        )
+        # fmt: off
+        _scatter_tap(gfeat_ptr, keys_ptr, tapw_ptr, cam, entry, y0, x0, ok00, w * w00, g, pmask,
+                     Hf, Wf, C, num_pixels, offs_c, cmask, ATOMIC)
+        _scatter_tap(gfeat_ptr, keys_ptr, tapw_ptr, cam, entry + 1, y0, x0 + 1, ok01, w * w01, g, pmask,
+                     Hf, Wf, C, num_pixels, offs_c, cmask, ATOMIC)
+        _scatter_tap(gfeat_ptr, keys_ptr, tapw_ptr, cam, entry + 2, y0 + 1, x0, ok10, w * w10, g, pmask,
+                     Hf, Wf, C, num_pixels, offs_c, cmask, ATOMIC)
+        _scatter_tap(gfeat_ptr, keys_ptr, tapw_ptr, cam, entry + 3, y0 + 1, x0 + 1, ok11, w * w11, g, pmask,
+                     Hf, Wf, C, num_pixels, offs_c, cmask, ATOMIC)
+        # fmt: on
     tl.store(gz_ptr + rows, grad_z.to(gz_ptr.dtype.element_ty), mask=pmask)
 
 

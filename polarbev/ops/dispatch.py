@@ -5,8 +5,8 @@
 - ``auto`` (default): the Triton kernels (through ``torch.ops.polarbev.*``) for CUDA tensors of a
   kernel dtype when triton is importable; the pure-torch reference otherwise.
 - ``reference``: always the reference.
-- ``triton``: always the kernels; an error for tensors they cannot take (CPU tensors work only
-  under ``TRITON_INTERPRET=1``).
+- ``triton``: always the kernels (``meta`` tensors: the ops' fake implementations); an error for
+  tensors they cannot take (CPU tensors work only under ``TRITON_INTERPRET=1``).
 
 Signatures and shapes are those of :mod:`polarbev.reference`.
 """
@@ -38,6 +38,8 @@ def use_kernels(tensor: torch.Tensor) -> bool:
         return False
     if name == "auto":
         return tensor.is_cuda and library.kernels_run_on(tensor)
+    if tensor.device.type == "meta":
+        return True  # shape-only runs go through the ops' fake implementations
     if not library.kernels_run_on(tensor):
         raise RuntimeError(
             "POLARBEV_BACKEND=triton needs triton and a CUDA tensor (or a CPU tensor with TRITON_INTERPRET=1) "
