@@ -73,7 +73,8 @@ def ensure_dataset(root: Path, spec: DatasetSpec, workers: int, progress: bool =
 
     dataroot = root / "synthetic-demo" / spec.key
     marker = dataroot / COMPLETE_MARKER
-    if marker.is_file() and json.loads(marker.read_text()) == asdict(spec):
+    settings = json.dumps(asdict(spec))
+    if marker.is_file() and marker.read_text() == settings:
         print(f"reusing the synthetic dataset in {dataroot}")
         return dataroot
     if dataroot.exists():
@@ -90,7 +91,7 @@ def ensure_dataset(root: Path, spec: DatasetSpec, workers: int, progress: bool =
         workers=workers,
         progress=progress,
     )
-    marker.write_text(json.dumps(asdict(spec)))
+    marker.write_text(settings)
     return dataroot
 
 
