@@ -5,8 +5,10 @@ Times (median of CUDA-event timings, ``triton.testing.do_bench``) forward and fo
 backward, and the kernels in deterministic mode; fp32 and bf16; B = 1 and 4; at the model's
 default shape (6 cameras, 28 x 60 x 64 features, 400 x 100 polar cells, 224 x 480 input; the
 200 x 200 Cartesian grid). Inputs rotate among several sets so that the timings do not run
-from L2. The ideal forward time is the bytes of its inputs read once plus its output written
-once, at the device-to-device copy bandwidth measured in the same run.
+from L2. Each case is timed eagerly (what a Python loop sees, host launch work included) and as
+replays of a CUDA graph of the same steps (device time only). The ideal forward time is the
+bytes of its inputs read once plus its output written once, at the device-to-device copy
+bandwidth measured in the same run.
 
     python bench/bench_ops.py --json bench.json --markdown RESULTS.md
 """
@@ -77,12 +79,11 @@ def forward_bytes(inputs: dict) -> int:
     return read + inputs["grad"].numel() * inputs["grad"].element_size()
 
 
-def time_sample(function: Callable, sets: list[dict], backward: bool) -> float:
-    rotation = cycle(sets)
+def sample_step(function: Callable, inputs: dict, backward: bool) -> Callable[[], None]:
+    """One polar_sample call (and its backward) on one input set."""
+    args = (inputs["features"], inputs["lidar2img"], inputs["cells"], inputs["heights"], inputs["camera_weights"])
 
     def step() -> None:
-        inputs = next(rotation)
-        args = (inputs["features"], inputs["lidar2img"], inputs["cells"], inputs["heights"], inputs["camera_weights"])
         if backward:
             out = function(*args, image_size=IMAGE)
             torch.autograd.grad(out, (args[0], args[3], args[4]), inputs["grad"])
@@ -90,21 +91,48 @@ def time_sample(function: Callable, sets: list[dict], backward: bool) -> float:
             with torch.no_grad():
                 function(*args, image_size=IMAGE)
 
-    return median_ms(step)
+    return step
 
 
-def time_resample(function: Callable, sets: list[tuple], backward: bool) -> float:
-    rotation = cycle(sets)
+def resample_step(function: Callable, inputs: tuple, backward: bool) -> Callable[[], None]:
+    """One polar_to_cartesian call (and its backward) on one input set."""
+    polar, indices, grad = inputs
 
     def step() -> None:
-        polar, indices, grad = next(rotation)
         if backward:
             torch.autograd.grad(function(polar, indices), (polar,), grad)
         else:
             with torch.no_grad():
                 function(polar, indices)
 
-    return median_ms(step)
+    return step
+
+
+def eager_ms(steps: list[Callable[[], None]]) -> float:
+    """Median time of one step, cycling through the input sets (includes the host's launch work)."""
+    rotation = cycle(steps)
+    return median_ms(lambda: next(rotation)())
+
+
+def graph_ms(steps: list[Callable[[], None]]) -> float | None:
+    """Median device time of one step with every step replayed from one CUDA graph, so the host's
+    launch work is out of the number; None (with a note) when the step cannot be captured."""
+    try:
+        side = torch.cuda.Stream()
+        side.wait_stream(torch.cuda.current_stream())
+        with torch.cuda.stream(side):
+            for _ in range(3):
+                for step in steps:
+                    step()
+        torch.cuda.current_stream().wait_stream(side)
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph):
+            for step in steps:
+                step()
+        return median_ms(graph.replay) / len(steps)
+    except RuntimeError as error:
+        print(f"graph capture failed: {error}", flush=True)
+        return None
 
 
 def resample_inputs(batch: int, dtype: torch.dtype) -> list[tuple]:
@@ -119,15 +147,19 @@ def resample_inputs(batch: int, dtype: torch.dtype) -> list[tuple]:
     return sets
 
 
-def run_variants(timer: Callable, function: Callable, sets: list, backward: bool) -> dict[str, float]:
-    """Times of the reference, the kernels (atomic backward) and, with a backward, deterministic mode."""
-    times = {"reference_ms": timer(function["reference"], sets, backward)}
-    ops.set_deterministic(False)
-    times["triton_ms"] = timer(function["triton"], sets, backward)
+def run_variants(make_step: Callable, function: dict, sets: list, backward: bool) -> dict[str, float | None]:
+    """Eager and graph-replayed times of the reference, the kernels (atomic backward) and, with a
+    backward, deterministic mode."""
+    times: dict[str, float | None] = {}
+    variants = [("reference", function["reference"], False), ("triton", function["triton"], False)]
     if backward:
-        ops.set_deterministic(True)
-        times["triton_deterministic_ms"] = timer(function["triton"], sets, backward)
-        ops.set_deterministic(False)
+        variants.append(("triton_deterministic", function["triton"], True))
+    for name, implementation, deterministic in variants:
+        ops.set_deterministic(deterministic)
+        steps = [make_step(implementation, inputs, backward) for inputs in sets]
+        times[f"{name}_ms"] = eager_ms(steps)
+        times[f"{name}_graph_ms"] = graph_ms(steps)
+    ops.set_deterministic(False)
     return times
 
 
@@ -147,21 +179,37 @@ def environment() -> dict[str, str]:
     }
 
 
+def _ms(value: float | None) -> str:
+    return "" if value is None else f"{value:.3f}"
+
+
+def _ratio(numerator: float | None, denominator: float | None) -> str:
+    return "" if numerator is None or denominator is None else f"{numerator / denominator:.1f}x"
+
+
 def markdown(results: dict) -> str:
+    """The results as a markdown table: eager times (host launch work included) and CUDA-graph
+    replays (device time only), speed-ups over the reference, deterministic mode, the ideal."""
     env = results["environment"]
     lines = [
         f"GPU: {env['gpu']} (driver {env['driver']}, CUDA {env['cuda']}); torch {env['torch']}, "
         f"triton {env['triton']}, Python {env['python']}; {env['date']}.",
         f"Copy bandwidth (read + write, 1 GiB device-to-device): {results['copy_bandwidth_gbs']:.0f} GB/s.",
         "",
-        "| op | dtype | B | pass | reference ms | triton ms | speed-up | deterministic ms | ideal ms | x ideal |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| op | dtype | B | pass | reference ms | triton ms | speed-up | reference graph ms | triton graph ms "
+        "| graph speed-up | deterministic ms (graph) | ideal ms | graph x ideal |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for row in results["rows"]:
-        det, ideal, triton_ms = row.get("triton_deterministic_ms"), row.get("ideal_ms"), row["triton_ms"]
-        cells = [row["op"], row["dtype"], str(row["batch"]), row["pass"], f"{row['reference_ms']:.3f}"]
-        cells += [f"{triton_ms:.3f}", f"{row['reference_ms'] / triton_ms:.1f}x", "" if det is None else f"{det:.3f}"]
-        cells += ["", ""] if ideal is None else [f"{ideal:.4f}", f"{triton_ms / ideal:.2f}"]
+        deterministic = row.get("triton_deterministic_ms")
+        deterministic_cell = ""
+        if deterministic is not None:
+            deterministic_cell = f"{deterministic:.3f} ({_ms(row.get('triton_deterministic_graph_ms'))})"
+        ideal, graph = row.get("ideal_ms"), row.get("triton_graph_ms")
+        cells = [row["op"], row["dtype"], str(row["batch"]), row["pass"]]
+        cells += [_ms(row["reference_ms"]), _ms(row["triton_ms"]), _ratio(row["reference_ms"], row["triton_ms"])]
+        cells += [_ms(row.get("reference_graph_ms")), _ms(graph), _ratio(row.get("reference_graph_ms"), graph)]
+        cells += [deterministic_cell, "" if ideal is None else f"{ideal:.4f}", _ratio(graph, ideal)]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -182,7 +230,7 @@ def main() -> None:
             for backward in (False, True):
                 row = {"op": "polar_sample", "dtype": str(dtype).split(".")[-1], "batch": batch}
                 row["pass"] = "fwd+bwd" if backward else "fwd"
-                row.update(run_variants(time_sample, sample, sets, backward))
+                row.update(run_variants(sample_step, sample, sets, backward))
                 if not backward:
                     row["ideal_ms"] = forward_bytes(sets[0]) / bandwidth * 1e3
                 results["rows"].append(row)
@@ -192,7 +240,7 @@ def main() -> None:
             for backward in (False, True):
                 row = {"op": "polar_to_cartesian", "dtype": str(dtype).split(".")[-1], "batch": batch}
                 row["pass"] = "fwd+bwd" if backward else "fwd"
-                row.update(run_variants(time_resample, resample, sets, backward))
+                row.update(run_variants(resample_step, resample, sets, backward))
                 results["rows"].append(row)
                 print(row, flush=True)
     with open(args.json, "w") as handle:
