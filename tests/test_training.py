@@ -10,7 +10,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from polarbev.training import TrainConfig, Trainer, load_checkpoint, load_model, train
+from polarbev import PolarBEV
+from polarbev.training import TrainConfig, Trainer, build_model_config, load_checkpoint, load_model, train
 from polarbev.training.evaluation import evaluate, evaluation_label_sets
 from polarbev.training.metrics_log import MetricsLog
 
@@ -42,6 +43,7 @@ def tiny_config(dataroot: Path, output_dir: Path, **changes) -> TrainConfig:
         log_every=1,
         val_every=1000,
         checkpoint_every=1000,
+        max_val_samples=4,
         progress=False,
     )
     values.update(changes)
@@ -62,15 +64,16 @@ def validation_iou(model, dataroot: Path) -> float:
 
 
 def test_tiny_model_learns_the_synthetic_scenes(dataroot, tmp_path):
-    cfg = tiny_config(dataroot, tmp_path / "run", steps=150, max_lr=3e-3, log_every=5, val_every=150)
-    untrained_dir = tmp_path / "untrained"
-    untrained = train(tiny_config(dataroot, untrained_dir, steps=1, max_lr=1e-12))
-    untrained_iou = validation_iou(load_model(untrained["checkpoint"]), dataroot)
+    cfg = tiny_config(
+        dataroot, tmp_path / "run", steps=500, batch_size=4, log_every=10, val_every=500, max_val_samples=None
+    )
+    torch.manual_seed(cfg.seed)
+    untrained_iou = validation_iou(PolarBEV(build_model_config(cfg)).eval(), dataroot)
     result = train(cfg)
     trained_iou = validation_iou(load_model(result["checkpoint"]), dataroot)
     losses = losses_by_step(tmp_path / "run")
-    first = sum(losses[s] for s in (5, 10, 15)) / 3
-    last = sum(losses[s] for s in (140, 145, 150)) / 3
+    first = sum(losses[s] for s in (10, 20, 30)) / 3
+    last = sum(losses[s] for s in (480, 490, 500)) / 3
     print(f"loss {first:.3f} -> {last:.3f}; val IoU untrained {untrained_iou:.3f} -> trained {trained_iou:.3f}")
     assert last < 0.8 * first
     assert trained_iou > untrained_iou + 0.1
