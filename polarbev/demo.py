@@ -8,9 +8,9 @@
    split by :func:`polarbev.training.train` for a bounded time (``--train-minutes``, 2 by default).
    The number of steps is calibrated from the time of one training step, so that the one-cycle
    schedule completes within the budget (``--steps`` fixes it instead).
-4. The first val samples are predicted and drawn in the layout of the paper's qualitative figures
-   (:func:`polarbev.viz.qualitative_figure`); IoU and PQ on those samples and the inference
-   frames per second (batch 1, six cameras a frame) are printed.
+4. Val samples spread over the split are predicted and drawn in the layout of the paper's
+   qualitative figures (:func:`polarbev.viz.qualitative_figure`); IoU and PQ on those samples and
+   the inference frames per second (batch 1, six cameras a frame) are printed.
 """
 
 from __future__ import annotations
@@ -34,6 +34,9 @@ from polarbev.postprocess import predict_instances
 
 VERSION = "v1.0-mini"
 LABEL_SET = "demo"
+MAX_STEPS = 600
+"""Most training steps of the demo: on a GPU about a minute. The tiny model starts to find the
+synthetic vehicles after about 300-400 steps of two samples (val IoU 0.15 at step 400 of 600)."""
 COMPLETE_MARKER = "demo-dataset.json"
 """Written into a dataset folder after generation finished; holds the generation settings."""
 
@@ -130,13 +133,13 @@ def train_demo_model(
     """Train the tiny preset on the train split; returns the checkpoint path.
 
     Without ``steps``, the count is ``minutes`` divided by the measured time of one step on ``probe``
-    (a collated batch of two samples), clamped to 5..300; ``minutes`` bounds the run either way.
+    (a collated batch of two samples), clamped to 5..:data:`MAX_STEPS`; ``minutes`` bounds the run either way.
     """
     from polarbev.training import TrainConfig, train
 
     if steps is None:
         per_step = seconds_per_step(preset("tiny"), probe, device)
-        steps = max(5, min(300, math.floor(0.85 * 60 * minutes / per_step)))
+        steps = max(5, min(MAX_STEPS, math.floor(0.85 * 60 * minutes / per_step)))
         print(f"one training step takes {per_step:.2f} s on {device}: training {steps} steps")
     cfg = TrainConfig(
         dataroot=str(dataroot),
@@ -153,7 +156,7 @@ def train_demo_model(
         checkpoint_every=steps,
         max_minutes=minutes,
         max_val_samples=2,
-        device=device.type,
+        device=str(device),
         progress=True,
     )
     result = train(cfg)
@@ -175,6 +178,15 @@ def measure_fps(model: PolarBEV, images: torch.Tensor, lidar2img: torch.Tensor, 
         model(images[frame : frame + 1], lidar2img[frame : frame + 1])
     synchronize(device)
     return repeats / (time.perf_counter() - start)
+
+
+def spread_indices(size: int, count: int) -> list[int]:
+    """``count`` indices spread evenly over ``range(size)``, first and last included (consecutive
+    keyframes of a scene look alike, so the figure shows samples far apart)."""
+    count = max(1, min(count, size))
+    if count == 1:
+        return [0]
+    return [round(index * (size - 1) / (count - 1)) for index in range(count)]
 
 
 def demo_labels(config: Any) -> dict[str, tuple[Any, str]]:
@@ -224,7 +236,7 @@ def run_demo(
     model = load_model(checkpoint, device)
     config = model.config
     val_set = NuScenesBEV(dataroot, VERSION, "val", image=config.image, label_sets=demo_labels(config))
-    shown = [val_set[index] for index in range(min(num_samples, len(val_set)))]
+    shown = [val_set[index] for index in spread_indices(len(val_set), num_samples)]
     batch = collate(shown)
     images, lidar2img = batch["images"].to(device), batch["lidar2img"].to(device)
     targets = batch["targets"][LABEL_SET]
@@ -275,7 +287,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", help="a checkpoint of `polarbev train` (default: train the tiny preset first)")
     parser.add_argument("--cache-dir", help="cache root (default: $POLARBEV_CACHE or ~/.cache/polarbev)")
     parser.add_argument("--train-minutes", type=float, default=2.0, help="training time bound (default: %(default)s)")
-    parser.add_argument("--steps", type=int, help="training steps (default: as many as fit the time bound, <= 300)")
+    parser.add_argument("--steps", type=int, help=f"training steps (default: as many as fit the time, <= {MAX_STEPS})")
     parser.add_argument("--samples", type=int, default=2, help="val samples to show and score (default: %(default)s)")
     parser.add_argument(
         "--scenes", type=int, default=defaults.scenes, help="synthetic scenes, 2..10 (default: %(default)s)"

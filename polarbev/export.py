@@ -257,10 +257,13 @@ def compare_onnx(
     """Run PyTorch (reference backend) and onnxruntime on the same inputs.
 
     Returns ``max_abs_<output>`` for each output (same units as the outputs: logits, cells,
-    centerness) and ``segmentation_iou`` between the two argmax maps.
+    centerness) and ``segmentation_iou`` between the two argmax maps. The model runs in eval mode
+    and gets its training flag back afterwards.
     """
+    training = model.training
     with forced_backend("reference"):
-        expected = FlatOutputs(model.eval()).eval()(images, lidar2img)
+        expected = FlatOutputs(model).eval()(images, lidar2img)
+    model.train(training)
     got = runner(images, lidar2img)
     report = {
         f"max_abs_{name}": float(np.abs(got[name] - value.float().cpu().numpy()).max())
@@ -278,7 +281,7 @@ def export_program(
     The ops dispatch as they would when the model runs on its device: on CUDA the fused ops enter
     the graph as ``torch.ops.polarbev.*`` custom ops (see :func:`custom_ops_in`), on CPU the
     reference path as aten ops. ``example`` (batch >= 2) defaults to :func:`example_inputs` on the
-    model's device.
+    model's device. The model is put in eval mode (the program records inference behaviour).
     """
     device = next(model.parameters()).device
     images, lidar2img = example if example is not None else example_inputs(model.config, device=device)

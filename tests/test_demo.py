@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from polarbev.cli import main
-from polarbev.demo import COMPLETE_MARKER, DatasetSpec, cache_root
+from polarbev.demo import COMPLETE_MARKER, DatasetSpec, cache_root, spread_indices
 
 pytestmark = pytest.mark.slow
 
@@ -14,6 +14,12 @@ def test_cache_root_prefers_the_option_then_the_environment(monkeypatch, tmp_pat
     monkeypatch.setenv("POLARBEV_CACHE", str(tmp_path / "env"))
     assert cache_root() == tmp_path / "env"
     assert cache_root(tmp_path / "option") == tmp_path / "option"
+
+
+def test_shown_samples_are_spread_over_the_split():
+    assert spread_indices(10, 2) == [0, 9]
+    assert spread_indices(10, 3) == [0, 4, 9]
+    assert spread_indices(1, 3) == [0] and spread_indices(5, 1) == [0]
 
 
 def test_demo_trains_predicts_and_draws_the_figure(tmp_path, capsys):
