@@ -194,6 +194,8 @@ class OnnxPolarBEV:
     ``runner(images, lidar2img)`` takes numpy arrays or torch tensors, images (B, N, 3, H, W) and
     lidar2img (B, N, 4, 4) with the N, H, W fixed at export (any B), and returns a dict of numpy
     arrays: segmentation (B, 2, X, Y), offset (B, 2, X, Y), centerness (B, 1, X, Y).
+    ``input_shapes`` holds the graph's input shapes (the batch as a name), ``config`` the exported
+    model's :class:`PolarBEVConfig` (None for a file without the polarbev metadata).
     """
 
     def __init__(self, path: str | Path, providers: list[str] | None = None) -> None:
@@ -205,8 +207,8 @@ class OnnxPolarBEV:
         if set(inputs) != set(INPUT_NAMES):
             raise ValueError(f"{self.path} has inputs {sorted(inputs)}, expected {list(INPUT_NAMES)}")
         self.input_shapes = {name: tuple(inputs[name].shape) for name in INPUT_NAMES}
-        metadata = self.session.get_modelmeta().custom_metadata_map
-        self.config = PolarBEVConfig.from_dict(json.loads(metadata[CONFIG_METADATA_KEY])) if metadata else None
+        stored = self.session.get_modelmeta().custom_metadata_map.get(CONFIG_METADATA_KEY)
+        self.config = PolarBEVConfig.from_dict(json.loads(stored)) if stored else None
 
     def expected_shape(self, name: str) -> str:
         """The shape of input ``name`` as text, the dynamic batch shown as ``B``."""
