@@ -31,6 +31,8 @@ from polarbev.training.state import capture_rng_state, restore_rng_state, seed_e
 LOGGER = logging.getLogger(__name__)
 
 CHECKPOINT_NAME = "last.pt"
+PLOTTED_TRAINING_KEYS = ("total", "segmentation", "centerness", "offset", "lr", "samples_per_s")
+"""Training-row metrics drawn in ``training_curves.png`` (with every validation IoU and PQ)."""
 
 
 def build_model_config(cfg: TrainConfig) -> PolarBEVConfig:
@@ -284,7 +286,11 @@ class Trainer:
             return None
         from polarbev.viz import plot_training_curves
 
-        return Path(plot_training_curves(self.log.rows(), self.output_dir / "training_curves.png"))
+        rows = self.log.rows()
+        logged = {key for row in rows for key in row}
+        keys = [key for key in PLOTTED_TRAINING_KEYS if key in logged]
+        keys += sorted(key for key in logged if key.startswith("val/") and key.endswith(("/iou", "/pq")))
+        return Path(plot_training_curves(rows, self.output_dir / "training_curves.png", keys=keys))
 
 
 def _flatten(results: dict[str, dict[str, float]]) -> dict[str, float]:
