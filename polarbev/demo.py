@@ -5,7 +5,7 @@
    ``synthetic-demo/<settings>``; ``--cache-dir`` replaces the cache root.
 2. It is read through nuscenes-devkit by :class:`polarbev.data.NuScenesBEV`.
 3. The model is loaded from ``--checkpoint``, or else the ``tiny`` preset is trained on the train
-   split by :func:`polarbev.training.train` for a bounded time (``--train-minutes``, 2 by default).
+   split by :func:`polarbev.training.train` for a bounded time (``--train-minutes``, 4 by default).
    The number of steps is calibrated from the time of one training step, so that the one-cycle
    schedule completes within the budget (``--steps`` fixes it instead).
 4. Val samples spread over the split are predicted and drawn in the layout of the paper's
@@ -286,7 +286,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--output", default="polarbev_demo.png", help="the PNG to write (default: %(default)s)")
     parser.add_argument("--checkpoint", help="a checkpoint of `polarbev train` (default: train the tiny preset first)")
     parser.add_argument("--cache-dir", help="cache root (default: $POLARBEV_CACHE or ~/.cache/polarbev)")
-    parser.add_argument("--train-minutes", type=float, default=2.0, help="training time bound (default: %(default)s)")
+    parser.add_argument("--train-minutes", type=float, default=4.0, help="training time bound (default: %(default)s)")
     parser.add_argument("--steps", type=int, help=f"training steps (default: as many as fit the time, <= {MAX_STEPS})")
     parser.add_argument("--samples", type=int, default=2, help="val samples to show and score (default: %(default)s)")
     parser.add_argument(
