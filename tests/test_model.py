@@ -80,10 +80,12 @@ def test_ablations_train_end_to_end(variant):
     assert outputs["segmentation"].shape == (2, 2, 80, 80)
     expected_aux = config.model.num_iterations - 1 if config.model.auxiliary_heads else 0
     assert len(outputs["aux_segmentation"]) == expected_aux
-    loss = outputs["segmentation"].square().mean() + sum(a.square().mean() for a in outputs["aux_segmentation"])
-    loss.backward()
+    heads = [outputs[name] for name in ("segmentation", "offset", "centerness")] + outputs["aux_segmentation"]
+    sum(head.square().mean() for head in heads).backward()
     assert model.surface.offset.weight.grad.abs().sum() > 0, "the surface must learn through the sampled heights"
     assert model.image_encoder.fuse[-1].weight.grad.abs().sum() > 0
+    unused = [name for name, parameter in model.named_parameters() if parameter.grad is None]
+    assert not unused, f"parameters outside the graph break DDP: {unused}"
 
 
 def test_ring_resize_matches_interpolate_without_wrap_and_rolls_with_it():

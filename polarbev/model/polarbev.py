@@ -45,8 +45,15 @@ class PolarBEV(nn.Module):
         self.queries = GridQueries(self.grid_shape, channels, model.decomposed_embedding)
         self.surface = SurfaceInit(channels, model.z_range, model.z_hypothesis)
         self.iterations = nn.ModuleList(
-            SamplingIteration(channels, model.num_cameras, self.grid_shape, circular, model.learned_camera_weights)
-            for _ in range(model.num_iterations)
+            SamplingIteration(
+                channels,
+                model.num_cameras,
+                self.grid_shape,
+                circular,
+                model.learned_camera_weights,
+                update_height=index < model.num_iterations - 1,
+            )
+            for index in range(model.num_iterations)
         )
         self.auxiliary_heads = nn.ModuleList(
             Head(channels, 2, circular) for _ in range(model.num_iterations - 1 if model.auxiliary_heads else 0)

@@ -38,6 +38,8 @@ def logit_to_height(logit: torch.Tensor, z_range: tuple[float, float]) -> torch.
 class SamplingIteration(nn.Module):
     """One iteration t: sample at the current heights, update the content, refine the surface.
 
+    The last iteration has no surface update (``update_height=False``): nothing would read it.
+
     Shapes: image features (B, N, Hf, Wf, C) channels-last, lidar2img (B, N, 4, 4), cells
     (P, 2) metres, positional (P, C), content (B, C, A, R), height logits (B, P).
     """
@@ -49,6 +51,7 @@ class SamplingIteration(nn.Module):
         grid_shape: tuple[int, int],
         circular: bool,
         learned_camera_weights: bool,
+        update_height: bool = True,
     ) -> None:
         super().__init__()
         self.grid_shape = grid_shape
@@ -57,9 +60,13 @@ class SamplingIteration(nn.Module):
         self.blocks = nn.Sequential(
             RingConvBNReLU(channels, channels, circular), RingConvBNReLU(channels, channels, circular)
         )
-        self.height_update = nn.Sequential(nn.Linear(channels, channels), nn.ReLU(inplace=True), nn.Linear(channels, 1))
-        nn.init.zeros_(self.height_update[-1].weight)
-        nn.init.zeros_(self.height_update[-1].bias)
+        self.height_update: nn.Sequential | None = None
+        if update_height:
+            self.height_update = nn.Sequential(
+                nn.Linear(channels, channels), nn.ReLU(inplace=True), nn.Linear(channels, 1)
+            )
+            nn.init.zeros_(self.height_update[-1].weight)
+            nn.init.zeros_(self.height_update[-1].bias)
 
     def forward(
         self,
@@ -84,5 +91,7 @@ class SamplingIteration(nn.Module):
         content_cells = content_cells + self.fuse(sampled.to(content_cells.dtype))
         content = content_cells.transpose(1, 2).reshape(batch, channels, *self.grid_shape)
         content = self.blocks(content)
-        update = self.height_update(content.flatten(2).transpose(1, 2)).squeeze(-1)
-        return content, height_logit + update.to(height_logit.dtype), heights
+        if self.height_update is not None:
+            update = self.height_update(content.flatten(2).transpose(1, 2)).squeeze(-1)
+            height_logit = height_logit + update.to(height_logit.dtype)
+        return content, height_logit, heights
