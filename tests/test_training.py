@@ -1,6 +1,7 @@
 """Training on a freshly generated synthetic dataset: learning, exact resume, DDP on gloo."""
 
 import json
+import math
 import os
 import socket
 import subprocess
@@ -160,3 +161,13 @@ def test_two_process_gloo_training_and_reduced_metrics_equal_one_process(dataroo
     two_results, one_results = json.loads(two.read_text())["results"], json.loads(one.read_text())["results"]
     assert two_results == one_results
     assert one_results["model/mask"]["pixels_tp"] + one_results["model/mask"]["pixels_fn"] > 0
+
+
+@pytest.mark.parametrize("precision", ["bf16", "fp16"])
+def test_mixed_precision_steps_stay_finite(dataroot, tmp_path, precision):
+    result = train(tiny_config(dataroot, tmp_path / precision, steps=2, precision=precision))
+    losses = losses_by_step(tmp_path / precision)
+    assert sorted(losses) == [1, 2]
+    assert all(math.isfinite(value) for value in losses.values())
+    state = load_checkpoint(result["checkpoint"])
+    assert (state["scaler"] != {}) == (precision == "fp16"), "only fp16 scales the loss"
