@@ -36,10 +36,10 @@ def build_datasets(cfg: TrainConfig, model_config: PolarBEVConfig) -> tuple[Data
     return train_set, val_set, label_sets
 
 
-def evaluation_batches(dataset: Dataset, context: DistributedContext, cfg: TrainConfig) -> DataLoader:
+def evaluation_batches(dataset: Dataset, context: DistributedContext, batch_size: int, num_workers: int) -> DataLoader:
     """This rank's share of ``dataset`` (samples rank, rank + world, ...; no padding, so pooled
     counters over the ranks equal a single-process pass), in order."""
     from polarbev.data import collate
 
     share = Subset(dataset, range(context.rank, len(dataset), context.world_size))
-    return DataLoader(share, batch_size=cfg.batch_size, num_workers=cfg.num_workers, collate_fn=collate)
+    return DataLoader(share, batch_size=batch_size, num_workers=num_workers, collate_fn=collate)

@@ -9,7 +9,6 @@ from pathlib import Path
 
 from polarbev.atomic import atomic_write_text
 from polarbev.training.arguments import add_data_arguments
-from polarbev.training.config import TrainConfig
 from polarbev.training.data import evaluation_batches
 from polarbev.training.distributed import init_distributed, shutdown_distributed
 from polarbev.training.evaluation import evaluate, evaluation_label_sets, format_results
@@ -37,10 +36,7 @@ def evaluate_checkpoint(args: argparse.Namespace) -> dict[str, dict[str, float]]
             from torch.utils.data import Subset
 
             dataset = Subset(dataset, range(min(args.max_samples, len(dataset))))
-        loader_cfg = TrainConfig(
-            dataroot=args.dataroot, output_dir=".", batch_size=args.batch_size, num_workers=args.workers
-        )
-        batches = evaluation_batches(dataset, context, loader_cfg)
+        batches = evaluation_batches(dataset, context, args.batch_size, args.workers)
         results = evaluate(model, batches, label_sets, context.device, args.precision)
         if context.is_main:
             output = Path(args.output) if args.output else Path(args.checkpoint).with_suffix(".eval.json")

@@ -223,7 +223,7 @@ class Trainer:
         return sums
 
     def validate(self) -> dict[str, dict[str, float]]:
-        batches = evaluation_batches(self.val_set, self.context, self.cfg)
+        batches = evaluation_batches(self.val_set, self.context, self.cfg.batch_size, self.cfg.num_workers)
         self.last_validation = evaluate(self.model, batches, self.label_sets, self.device, self.cfg.precision)
         return self.last_validation
 
