@@ -70,6 +70,12 @@ def _project(m_ptr, x, y, z, img_h, img_w, sx, sy):
 
 
 @triton.jit
+def _any(mask):
+    """Whether any element of the [BLOCK_P] mask is set (a scalar, for a branch taken by the whole program)."""
+    return tl.max(mask.to(tl.int32), axis=0) > 0
+
+
+@triton.jit
 def _load_points(cells_ptr, z_ptr, b, offs_p, pmask, P):
     """(x, y, z) [BLOCK_P] float32 of the points ``offs_p`` of batch element ``b``."""
     x = tl.load(cells_ptr + 2 * offs_p, mask=pmask, other=0.0).to(tl.float32)
@@ -128,6 +134,15 @@ def _scatter_tap(
         tl.store(tapw_ptr + entry, tl.where(ok, tap_w, 0.0), mask=pmask)
 
 
+@triton.jit
+def _mark_no_taps(keys_ptr, tapw_ptr, entry, pmask, num_pixels):
+    """Deterministic mode, a camera no point of the block sees: its four tap entries get the sentinel
+    pixel ``num_pixels`` and weight zero."""
+    for tap in tl.static_range(4):
+        tl.store(keys_ptr + entry + tap, tl.full(entry.shape, num_pixels, tl.int32), mask=pmask)
+        tl.store(tapw_ptr + entry + tap, tl.zeros(entry.shape, tl.float32), mask=pmask)
+
+
 @triton.autotune(configs=tuning_configs(_FORWARD_CONFIGS), key=["N", "C"])
 @triton.jit
 def _forward_kernel(
@@ -146,13 +161,14 @@ def _forward_kernel(
         cam = b * N + n
         visible, fx, fy, _, _ = _project(l2i_ptr + cam * 16, x, y, z, img_h, img_w, sx, sy)
         visible = visible & pmask
-        w = _camera_weight(cw_ptr, b, n, offs_p, visible, P, N, HAS_WEIGHTS)
-        x0, y0, ax, ay, ok_x0, ok_x1, ok_y0, ok_y1 = _tap_grid(fx, fy, visible, Hf, Wf)
-        cam_ptr = feat_ptr + cam.to(tl.int64) * Hf * Wf * C
-        acc += (w * (1 - ax) * (1 - ay))[:, None] * _load_tap(cam_ptr, y0, x0, ok_y0 & ok_x0, Wf, C, offs_c, cmask)
-        acc += (w * ax * (1 - ay))[:, None] * _load_tap(cam_ptr, y0, x0 + 1, ok_y0 & ok_x1, Wf, C, offs_c, cmask)
-        acc += (w * (1 - ax) * ay)[:, None] * _load_tap(cam_ptr, y0 + 1, x0, ok_y1 & ok_x0, Wf, C, offs_c, cmask)
-        acc += (w * ax * ay)[:, None] * _load_tap(cam_ptr, y0 + 1, x0 + 1, ok_y1 & ok_x1, Wf, C, offs_c, cmask)
+        if _any(visible):  # most cameras see none of a block's points: skip their taps
+            w = _camera_weight(cw_ptr, b, n, offs_p, visible, P, N, HAS_WEIGHTS)
+            x0, y0, ax, ay, ok_x0, ok_x1, ok_y0, ok_y1 = _tap_grid(fx, fy, visible, Hf, Wf)
+            cam_ptr = feat_ptr + cam.to(tl.int64) * Hf * Wf * C
+            acc += (w * (1 - ax) * (1 - ay))[:, None] * _load_tap(cam_ptr, y0, x0, ok_y0 & ok_x0, Wf, C, offs_c, cmask)
+            acc += (w * ax * (1 - ay))[:, None] * _load_tap(cam_ptr, y0, x0 + 1, ok_y0 & ok_x1, Wf, C, offs_c, cmask)
+            acc += (w * (1 - ax) * ay)[:, None] * _load_tap(cam_ptr, y0 + 1, x0, ok_y1 & ok_x0, Wf, C, offs_c, cmask)
+            acc += (w * ax * ay)[:, None] * _load_tap(cam_ptr, y0 + 1, x0 + 1, ok_y1 & ok_x1, Wf, C, offs_c, cmask)
     rows = (b * P + offs_p).to(tl.int64)
     out_ptrs = out_ptr + rows[:, None] * C + offs_c[None, :]
     tl.store(out_ptrs, acc.to(out_ptr.dtype.element_ty), mask=pmask[:, None] & cmask[None, :])
@@ -185,38 +201,42 @@ def _backward_kernel(
         cam = b * N + n
         visible, fx, fy, dfx_dz, dfy_dz = _project(l2i_ptr + cam * 16, x, y, z, img_h, img_w, sx, sy)
         visible = visible & pmask
-        w = _camera_weight(cw_ptr, b, n, offs_p, visible, P, N, HAS_WEIGHTS)
-        x0, y0, ax, ay, ok_x0, ok_x1, ok_y0, ok_y1 = _tap_grid(fx, fy, visible, Hf, Wf)
-        cam_ptr = feat_ptr + cam.to(tl.int64) * Hf * Wf * C
-        ok00 = ok_y0 & ok_x0
-        ok01 = ok_y0 & ok_x1
-        ok10 = ok_y1 & ok_x0
-        ok11 = ok_y1 & ok_x1
-        d00 = tl.sum(_load_tap(cam_ptr, y0, x0, ok00, Wf, C, offs_c, cmask) * g, axis=1)
-        d01 = tl.sum(_load_tap(cam_ptr, y0, x0 + 1, ok01, Wf, C, offs_c, cmask) * g, axis=1)
-        d10 = tl.sum(_load_tap(cam_ptr, y0 + 1, x0, ok10, Wf, C, offs_c, cmask) * g, axis=1)
-        d11 = tl.sum(_load_tap(cam_ptr, y0 + 1, x0 + 1, ok11, Wf, C, offs_c, cmask) * g, axis=1)
-        w00 = (1 - ax) * (1 - ay)
-        w01 = ax * (1 - ay)
-        w10 = (1 - ax) * ay
-        w11 = ax * ay
-        if HAS_WEIGHTS:
-            sample_dot = tl.where(visible, w00 * d00 + w01 * d01 + w10 * d10 + w11 * d11, 0.0)
-            tl.store(gcw_ptr + rows * N + n, sample_dot.to(gcw_ptr.dtype.element_ty), mask=pmask)
-        d_dfx = (1 - ay) * (d01 - d00) + ay * (d11 - d10)
-        d_dfy = (1 - ax) * (d10 - d00) + ax * (d11 - d01)
-        grad_z += w * (d_dfx * dfx_dz + d_dfy * dfy_dz)
         entry = ((cam * P).to(tl.int64) + offs_p) * 4
-        # fmt: off
-        _scatter_tap(gfeat_ptr, keys_ptr, tapw_ptr, cam, entry, y0, x0, ok00, w * w00, g, pmask,
-                     Hf, Wf, C, num_pixels, offs_c, cmask, ATOMIC)
-        _scatter_tap(gfeat_ptr, keys_ptr, tapw_ptr, cam, entry + 1, y0, x0 + 1, ok01, w * w01, g, pmask,
-                     Hf, Wf, C, num_pixels, offs_c, cmask, ATOMIC)
-        _scatter_tap(gfeat_ptr, keys_ptr, tapw_ptr, cam, entry + 2, y0 + 1, x0, ok10, w * w10, g, pmask,
-                     Hf, Wf, C, num_pixels, offs_c, cmask, ATOMIC)
-        _scatter_tap(gfeat_ptr, keys_ptr, tapw_ptr, cam, entry + 3, y0 + 1, x0 + 1, ok11, w * w11, g, pmask,
-                     Hf, Wf, C, num_pixels, offs_c, cmask, ATOMIC)
-        # fmt: on
+        sample_dot = tl.zeros((BLOCK_P,), dtype=tl.float32)
+        if _any(visible):  # most cameras see none of a block's points: skip their taps
+            w = _camera_weight(cw_ptr, b, n, offs_p, visible, P, N, HAS_WEIGHTS)
+            x0, y0, ax, ay, ok_x0, ok_x1, ok_y0, ok_y1 = _tap_grid(fx, fy, visible, Hf, Wf)
+            cam_ptr = feat_ptr + cam.to(tl.int64) * Hf * Wf * C
+            ok00 = ok_y0 & ok_x0
+            ok01 = ok_y0 & ok_x1
+            ok10 = ok_y1 & ok_x0
+            ok11 = ok_y1 & ok_x1
+            d00 = tl.sum(_load_tap(cam_ptr, y0, x0, ok00, Wf, C, offs_c, cmask) * g, axis=1)
+            d01 = tl.sum(_load_tap(cam_ptr, y0, x0 + 1, ok01, Wf, C, offs_c, cmask) * g, axis=1)
+            d10 = tl.sum(_load_tap(cam_ptr, y0 + 1, x0, ok10, Wf, C, offs_c, cmask) * g, axis=1)
+            d11 = tl.sum(_load_tap(cam_ptr, y0 + 1, x0 + 1, ok11, Wf, C, offs_c, cmask) * g, axis=1)
+            w00 = (1 - ax) * (1 - ay)
+            w01 = ax * (1 - ay)
+            w10 = (1 - ax) * ay
+            w11 = ax * ay
+            sample_dot = tl.where(visible, w00 * d00 + w01 * d01 + w10 * d10 + w11 * d11, 0.0)
+            d_dfx = (1 - ay) * (d01 - d00) + ay * (d11 - d10)
+            d_dfy = (1 - ax) * (d10 - d00) + ax * (d11 - d01)
+            grad_z += w * (d_dfx * dfx_dz + d_dfy * dfy_dz)
+            # fmt: off
+            _scatter_tap(gfeat_ptr, keys_ptr, tapw_ptr, cam, entry, y0, x0, ok00, w * w00, g, pmask,
+                         Hf, Wf, C, num_pixels, offs_c, cmask, ATOMIC)
+            _scatter_tap(gfeat_ptr, keys_ptr, tapw_ptr, cam, entry + 1, y0, x0 + 1, ok01, w * w01, g, pmask,
+                         Hf, Wf, C, num_pixels, offs_c, cmask, ATOMIC)
+            _scatter_tap(gfeat_ptr, keys_ptr, tapw_ptr, cam, entry + 2, y0 + 1, x0, ok10, w * w10, g, pmask,
+                         Hf, Wf, C, num_pixels, offs_c, cmask, ATOMIC)
+            _scatter_tap(gfeat_ptr, keys_ptr, tapw_ptr, cam, entry + 3, y0 + 1, x0 + 1, ok11, w * w11, g, pmask,
+                         Hf, Wf, C, num_pixels, offs_c, cmask, ATOMIC)
+            # fmt: on
+        elif not ATOMIC:
+            _mark_no_taps(keys_ptr, tapw_ptr, entry, pmask, num_pixels)
+        if HAS_WEIGHTS:
+            tl.store(gcw_ptr + rows * N + n, sample_dot.to(gcw_ptr.dtype.element_ty), mask=pmask)
     tl.store(gz_ptr + rows, grad_z.to(gz_ptr.dtype.element_ty), mask=pmask)
 
 

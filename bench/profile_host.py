@@ -1,0 +1,125 @@
+"""Where the time of one eager ``polar_sample`` step goes: host (Python, launch) against device.
+
+For each piece of the fused op's call path (the Triton launchers called directly, the
+``torch.library`` ops, the autograd step) it prints the host time per call (calls issued
+back to back, then one synchronisation; the GPU work of each call is far shorter than
+its launch work, so this is what the host spends) and the device time (CUDA events).
+Then a ``cProfile`` of the backward launcher and a ``torch.profiler`` table of whole steps.
+
+    python bench/profile_host.py [--batch 1] [--dtype float32]
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import math
+import pstats
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+
+import torch
+from polarbev.kernels.polar_sample import polar_sample_backward, polar_sample_forward
+
+from polarbev import ops, reference
+from polarbev.geometry import polar_cell_centres
+from polarbev.ops.testing import polar_sample_case
+
+IMAGE = (224, 480)
+CALLS = 300
+
+
+def host_and_device_us(step: Callable[[], object]) -> tuple[float, float]:
+    """(host µs per call with calls issued back to back, device µs per call by CUDA events)."""
+    for _ in range(20):
+        step()
+    torch.cuda.synchronize()
+    start_event, end_event = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+    start = time.perf_counter()
+    start_event.record()
+    for _ in range(CALLS):
+        step()
+    end_event.record()
+    host = (time.perf_counter() - start) / CALLS * 1e6
+    torch.cuda.synchronize()
+    return host, start_event.elapsed_time(end_event) / CALLS * 1e3
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--batch", type=int, default=1)
+    parser.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"))
+    args = parser.parse_args()
+    dtype = getattr(torch, args.dtype)
+    cells = polar_cell_centres(400, 100, 50 * math.sqrt(2)).cuda()
+    case = polar_sample_case(
+        args.batch, 6, (28, 60), 64, cells.shape[0], IMAGE, dtype=dtype, hard_cases=False,
+        generator=torch.Generator().manual_seed(0), device="cuda",
+    )  # fmt: skip
+    features = case.features.requires_grad_()
+    heights = (case.heights / 3).requires_grad_()
+    weights = case.camera_weights.requires_grad_()
+    grad = torch.randn(args.batch, cells.shape[0], 64, device="cuda", dtype=dtype)
+    inputs = (features, case.lidar2img, cells, heights, weights)
+
+    def autograd_step(function: Callable) -> Callable[[], object]:
+        def step() -> object:
+            out = function(*inputs, image_size=IMAGE)
+            return torch.autograd.grad(out, (features, heights, weights), grad)
+
+        return step
+
+    def no_grad(function: Callable[[], object]) -> Callable[[], object]:
+        def step() -> object:
+            with torch.no_grad():
+                return function()
+
+        return step
+
+    worker = ThreadPoolExecutor(max_workers=1)  # like the autograd engine's device thread
+    cheap = torch.randn(16, device="cuda", requires_grad=True)
+    pieces: dict[str, Callable[[], object]] = {
+        "launcher forward": no_grad(lambda: polar_sample_forward(*inputs, IMAGE)),
+        "launcher backward (atomic)": no_grad(lambda: polar_sample_backward(grad, *inputs, IMAGE)),
+        "torch.ops forward (no grad)": no_grad(lambda: torch.ops.polarbev.polar_sample(*inputs, list(IMAGE))),
+        "torch.ops backward op": no_grad(
+            lambda: torch.ops.polarbev.polar_sample_backward(grad, *inputs, list(IMAGE), False)
+        ),
+        "ops.polar_sample fwd+bwd": autograd_step(ops.polar_sample),
+        "reference fwd (no grad)": no_grad(lambda: reference.polar_sample(*inputs, image_size=IMAGE)),
+        "reference fwd+bwd": autograd_step(reference.polar_sample),
+        "launcher backward, in a worker thread": lambda: worker.submit(
+            polar_sample_backward, grad, *inputs, IMAGE
+        ).result(),
+        "empty call in a worker thread (floor)": lambda: worker.submit(int).result(),
+        "torch.zeros of the feature gradient": lambda: torch.zeros(features.numel(), device="cuda"),
+        "autograd.grad of x * 2 (floor)": lambda: torch.autograd.grad(cheap * 2, (cheap,), torch.ones_like(cheap)),
+    }
+    print(f"{'piece':40s} {'host us':>10s} {'device us':>10s}")
+    for name, step in pieces.items():
+        host, device = host_and_device_us(step)
+        print(f"{name:40s} {host:10.1f} {device:10.1f}", flush=True)
+
+    profiler = cProfile.Profile()
+    backward = pieces["launcher backward (atomic)"]
+    profiler.enable()
+    for _ in range(CALLS):
+        backward()
+    profiler.disable()
+    torch.cuda.synchronize()
+    print(f"\ncProfile of {CALLS} backward launcher calls (by own time):")
+    pstats.Stats(profiler).sort_stats("tottime").print_stats(25)
+
+    step = pieces["ops.polar_sample fwd+bwd"]
+    with torch.profiler.profile(
+        activities=[torch.profiler.ProfilerActivity.CPU, torch.profiler.ProfilerActivity.CUDA]
+    ) as prof:
+        for _ in range(20):
+            step()
+        torch.cuda.synchronize()
+    print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=25))
+
+
+if __name__ == "__main__":
+    main()
