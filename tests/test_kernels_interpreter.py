@@ -151,6 +151,31 @@ else:
             assert relative_error(value, expected[key]) <= TOLERANCE[dtype], f"{key} seed={seed}"
             assert relative_error(value, from_oracle[key]) <= TOLERANCE[dtype], f"{key} seed={seed}"
 
+    @pytest.mark.parametrize("deterministic", [False, True], ids=["atomic", "deterministic"])
+    def test_eager_functions_equal_the_custom_ops(deterministic):
+        """ops.* in eager mode (polarbev.ops.eager) and torch.ops.polarbev.* (what torch.compile
+        traces) give bit-identical outputs and gradients."""
+        ops.set_deterministic(deterministic)
+        generator, seed = fresh_generator()
+        case = polar_sample_case(2, 6, (5, 7), 12, 29, IMAGE, generator=generator)
+        grad_out = torch.randn(2, 29, 12, generator=generator)
+
+        def custom_op(*args, image_size):
+            return torch.ops.polarbev.polar_sample(*args, list(image_size))
+
+        polar, indices = polar_to_cartesian_case(2, 3, (9, 5), (6, 7), generator=generator)
+        grad_cartesian = torch.randn(2, 3, 6, 7, generator=generator)
+        eager = polar_sample_outputs(ops.polar_sample, case, grad_out)
+        registered = polar_sample_outputs(custom_op, case, grad_out)
+        for key, value in polar_to_cartesian_outputs(ops.polar_to_cartesian, polar, indices, grad_cartesian).items():
+            eager[f"cartesian_{key}"] = value
+        resample = torch.ops.polarbev.polar_to_cartesian
+        for key, value in polar_to_cartesian_outputs(resample, polar, indices, grad_cartesian).items():
+            registered[f"cartesian_{key}"] = value
+        assert eager.keys() == registered.keys()
+        for key in eager:
+            assert torch.equal(eager[key], registered[key]), f"{key} seed={seed}"
+
     def test_opcheck_with_the_kernels():
         case = polar_sample_case(1, 2, (4, 5), 6, 13, IMAGE)
         features, heights, weights = (t.requires_grad_() for t in (case.features, case.heights, case.camera_weights))

@@ -2,13 +2,15 @@
 
 ``POLARBEV_BACKEND`` picks the implementation:
 
-- ``auto`` (default): the Triton kernels (through ``torch.ops.polarbev.*``) for CUDA tensors of a
-  kernel dtype when triton is importable; the pure-torch reference otherwise.
+- ``auto`` (default): the Triton kernels for CUDA tensors of a kernel dtype when triton is
+  importable; the pure-torch reference otherwise.
 - ``reference``: always the reference.
 - ``triton``: always the kernels (``meta`` tensors: the ops' fake implementations); an error for
   tensors they cannot take (CPU tensors work only under ``TRITON_INTERPRET=1``).
 
-Signatures and shapes are those of :mod:`polarbev.reference`.
+The kernels are reached through the ``torch.ops.polarbev.*`` custom ops while ``torch.compile`` or
+``torch.export`` traces and for ``meta`` tensors, and through the lighter autograd functions of
+:mod:`polarbev.ops.eager` in eager mode. Signatures and shapes are those of :mod:`polarbev.reference`.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ import os
 import torch
 
 from polarbev import reference
-from polarbev.ops import library
+from polarbev.ops import eager, library
 
 BACKENDS = ("auto", "reference", "triton")
 
@@ -48,6 +50,11 @@ def use_kernels(tensor: torch.Tensor) -> bool:
     return True
 
 
+def _eager(tensor: torch.Tensor) -> bool:
+    """Whether a kernel call on ``tensor`` may skip the custom op (eager mode, real data)."""
+    return tensor.device.type != "meta" and not torch.compiler.is_compiling()
+
+
 def polar_sample(
     features: torch.Tensor,
     lidar2img: torch.Tensor,
@@ -60,6 +67,8 @@ def polar_sample(
     """Multi-view projection + bilinear sampling + mask + camera sum: (B, P, C). See
     :func:`polarbev.reference.polar_sample`."""
     if use_kernels(features):
+        if _eager(features):
+            return eager.PolarSample.apply(features, lidar2img, cells, heights, camera_weights, tuple(image_size))
         return torch.ops.polarbev.polar_sample(features, lidar2img, cells, heights, camera_weights, list(image_size))
     return reference.polar_sample(features, lidar2img, cells, heights, camera_weights, image_size=image_size)
 
@@ -68,6 +77,8 @@ def polar_to_cartesian(polar: torch.Tensor, sample_indices: torch.Tensor) -> tor
     """Bilinear polar -> Cartesian resampling with angular wrap: (B, C, X, Y). See
     :func:`polarbev.reference.polar_to_cartesian`."""
     if use_kernels(polar):
+        if _eager(polar):
+            return eager.PolarToCartesian.apply(polar, sample_indices)
         return torch.ops.polarbev.polar_to_cartesian(polar, sample_indices)
     return reference.polar_to_cartesian(polar, sample_indices)
 

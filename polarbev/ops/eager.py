@@ -1,0 +1,61 @@
+"""Eager-mode autograd functions of the fused ops: the Triton launchers called directly.
+
+``torch.ops.polarbev.*`` (:mod:`polarbev.ops.library`) is what ``torch.compile``,
+``torch.export`` and ``torch.library.opcheck`` see. In eager mode every call through a custom
+op makes several Python round trips through the dispatcher (the op, its autograd wrapper, the
+backward op); these functions run the same launchers with the same gradients without them, so
+an eager step spends less host time per op.
+
+Shapes are those of :mod:`polarbev.reference`.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from polarbev.ops.determinism import deterministic
+
+
+class PolarSample(torch.autograd.Function):
+    """``polar_sample`` on the Triton kernels: features (B, N, Hf, Wf, C), lidar2img (B, N, 4, 4),
+    cells (P, 2) m, heights (B, P) m, camera_weights (B, P, N) or None -> (B, P, C)."""
+
+    @staticmethod
+    def forward(ctx, features, lidar2img, cells, heights, camera_weights, image_size):
+        from polarbev.kernels.polar_sample import polar_sample_forward
+
+        ctx.save_for_backward(features, lidar2img, cells, heights, camera_weights)
+        ctx.image_size = image_size
+        return polar_sample_forward(features, lidar2img, cells, heights, camera_weights, image_size)
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        from polarbev.kernels.polar_sample import polar_sample_backward
+
+        features, lidar2img, cells, heights, camera_weights = ctx.saved_tensors
+        grad_f, grad_z, grad_w = polar_sample_backward(
+            grad_out, features, lidar2img, cells, heights, camera_weights, ctx.image_size, deterministic=deterministic()
+        )
+        return grad_f, None, None, grad_z, grad_w, None
+
+
+class PolarToCartesian(torch.autograd.Function):
+    """``polar_to_cartesian`` on the Triton kernels: polar (B, C, A, R), sample_indices (X, Y, 2)
+    -> (B, C, X, Y)."""
+
+    @staticmethod
+    def forward(ctx, polar, sample_indices):
+        from polarbev.kernels.polar_to_cartesian import polar_to_cartesian_forward
+
+        ctx.save_for_backward(sample_indices)
+        ctx.polar_shape = tuple(polar.shape)
+        ctx.dtype = polar.dtype
+        return polar_to_cartesian_forward(polar, sample_indices)
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        from polarbev.kernels.polar_to_cartesian import polar_to_cartesian_backward
+
+        (sample_indices,) = ctx.saved_tensors
+        grad = polar_to_cartesian_backward(grad_out, sample_indices, ctx.polar_shape, deterministic=deterministic())
+        return grad.to(ctx.dtype), None
