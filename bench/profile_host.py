@@ -86,7 +86,10 @@ def main() -> None:
         "torch.ops backward op": no_grad(
             lambda: torch.ops.polarbev.polar_sample_backward(grad, *inputs, list(IMAGE), False)
         ),
-        "ops.polar_sample fwd+bwd": autograd_step(ops.polar_sample),
+        "ops.polar_sample fwd+bwd (eager function)": autograd_step(ops.polar_sample),
+        "torch.ops fwd+bwd (custom op autograd)": autograd_step(
+            lambda *tensors, image_size: torch.ops.polarbev.polar_sample(*tensors, list(image_size))
+        ),
         "reference fwd (no grad)": no_grad(lambda: reference.polar_sample(*inputs, image_size=IMAGE)),
         "reference fwd+bwd": autograd_step(reference.polar_sample),
         "launcher backward, in a worker thread": lambda: worker.submit(
@@ -111,7 +114,7 @@ def main() -> None:
     print(f"\ncProfile of {CALLS} backward launcher calls (by own time):")
     pstats.Stats(profiler).sort_stats("tottime").print_stats(25)
 
-    step = pieces["ops.polar_sample fwd+bwd"]
+    step = pieces["ops.polar_sample fwd+bwd (eager function)"]
     with torch.profiler.profile(
         activities=[torch.profiler.ProfilerActivity.CPU, torch.profiler.ProfilerActivity.CUDA]
     ) as prof:
