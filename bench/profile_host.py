@@ -20,6 +20,7 @@ from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 
 import torch
+from polarbev.kernels import polar_sample as sample_kernels
 from polarbev.kernels.polar_sample import polar_sample_backward, polar_sample_forward
 
 from polarbev import ops, reference
@@ -103,6 +104,9 @@ def main() -> None:
     for name, step in pieces.items():
         host, device = host_and_device_us(step)
         print(f"{name:40s} {host:10.1f} {device:10.1f}", flush=True)
+
+    for kernel in (sample_kernels._forward_kernel, sample_kernels._backward_kernel):
+        print(f"autotuner's choice for {kernel.base_fn.__name__}: {kernel.best_config}")
 
     profiler = cProfile.Profile()
     backward = pieces["launcher backward (atomic)"]
