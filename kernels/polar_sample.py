@@ -28,16 +28,12 @@ _MIN_DEPTH = tl.constexpr(MIN_DEPTH)
 # BLOCK_P points x BLOCK_C (= next power of two of C) channels per program; the tuner picks per
 # (N, C, dtype). Candidates chosen from the sm_90 resource report (bench/compile_report.py): at C = 64
 # they fit the register file without spilling (the backward holds g and four tap tiles at once, so
-# it takes fewer points per warp than the forward). The last two forward candidates (fewer warps per
-# program, so the whole-block test that skips an unseen camera is cheaper) were added with that skip;
-# the tuner keeps them only where they are faster.
+# it takes fewer points per warp than the forward).
 _FORWARD_CONFIGS = [
     triton.Config({"BLOCK_P": 32}, num_warps=4),
     triton.Config({"BLOCK_P": 16}, num_warps=2),
     triton.Config({"BLOCK_P": 64}, num_warps=4),
     triton.Config({"BLOCK_P": 128}, num_warps=8),
-    triton.Config({"BLOCK_P": 16}, num_warps=1),
-    triton.Config({"BLOCK_P": 32}, num_warps=2),
 ]
 _BACKWARD_CONFIGS = [
     triton.Config({"BLOCK_P": 32}, num_warps=4),
@@ -116,8 +112,7 @@ def _tap_grid(fx, fy, visible, Hf, Wf):
 def _load_tap(cam_ptr, iy, ix, ok, Wf, C, offs_c, cmask):
     """[BLOCK_P, BLOCK_C] float32 features of one camera at pixels (iy, ix), zero where not ``ok``."""
     ptrs = cam_ptr + ((iy * Wf + ix) * C)[:, None] + offs_c[None, :]
-    # the feature maps (a few MB) are read again by neighbouring points: keep them in L2
-    return tl.load(ptrs, mask=ok[:, None] & cmask[None, :], other=0.0, eviction_policy="evict_last").to(tl.float32)
+    return tl.load(ptrs, mask=ok[:, None] & cmask[None, :], other=0.0).to(tl.float32)
 
 
 @triton.jit
@@ -176,10 +171,7 @@ def _forward_kernel(
             acc += (w * ax * ay)[:, None] * _load_tap(cam_ptr, y0 + 1, x0 + 1, ok_y1 & ok_x1, Wf, C, offs_c, cmask)
     rows = (b * P + offs_p).to(tl.int64)
     out_ptrs = out_ptr + rows[:, None] * C + offs_c[None, :]
-    # the output is written once and not read here: stream it past L2
-    tl.store(
-        out_ptrs, acc.to(out_ptr.dtype.element_ty), mask=pmask[:, None] & cmask[None, :], eviction_policy="evict_first"
-    )
+    tl.store(out_ptrs, acc.to(out_ptr.dtype.element_ty), mask=pmask[:, None] & cmask[None, :])
 
 
 @triton.autotune(configs=tuning_configs(_BACKWARD_CONFIGS), key=["N", "C", "ATOMIC"], reset_to_zero=["gfeat_ptr"])
