@@ -7,6 +7,7 @@ kernel output starts as NaN) set; the parent process only launches it and checks
 Small shapes, float32 and float16 (the interpreter has no bf16 maths and no fp16 atomics).
 """
 
+import math
 import os
 import subprocess
 import sys
@@ -121,6 +122,24 @@ else:
         for key in first:
             assert torch.equal(first[key], second[key]), key
             assert relative_error(first[key], atomic[key]) <= 1e-6, f"{key} seed={seed}"
+
+    def test_deterministic_backward_where_cameras_see_no_point_of_a_block():
+        """Points on one ray, ordered as the model orders its polar cells: most cameras see no point
+        of a block and the kernels skip them, yet in deterministic mode their tap entries (NaN-poisoned)
+        must still be written."""
+        ops.set_deterministic(True)
+        generator, seed = fresh_generator()
+        case = polar_sample_case(1, 6, (5, 7), 8, 40, IMAGE, hard_cases=False, generator=generator)
+        angle = 2 * math.pi * torch.rand(1, generator=generator)
+        radius = torch.linspace(1.0, 30.0, 40)
+        case.cells = torch.stack([radius * torch.cos(angle), radius * torch.sin(angle)], dim=-1)
+        case.heights = case.heights / 6
+        grad_out = torch.randn(1, 40, 8, generator=generator)
+        kernel = polar_sample_outputs(ops.polar_sample, case, grad_out)
+        expected = polar_sample_outputs(reference.polar_sample, case, grad_out, torch.float64)
+        assert expected["out"].abs().sum() > 0, f"seed={seed}"
+        for key, value in kernel.items():
+            assert relative_error(value, expected[key]) <= TOLERANCE[torch.float32], f"{key} seed={seed}"
 
     RESAMPLE_CASES = {
         # name: (batch, C, (A, R), (X, Y), dtype)

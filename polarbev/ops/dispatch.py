@@ -50,7 +50,7 @@ def use_kernels(tensor: torch.Tensor) -> bool:
     return True
 
 
-def _eager(tensor: torch.Tensor) -> bool:
+def _skips_custom_op(tensor: torch.Tensor) -> bool:
     """Whether a kernel call on ``tensor`` may skip the custom op (eager mode, real data)."""
     return tensor.device.type != "meta" and not torch.compiler.is_compiling()
 
@@ -67,7 +67,7 @@ def polar_sample(
     """Multi-view projection + bilinear sampling + mask + camera sum: (B, P, C). See
     :func:`polarbev.reference.polar_sample`."""
     if use_kernels(features):
-        if _eager(features):
+        if _skips_custom_op(features):
             return eager.PolarSample.apply(features, lidar2img, cells, heights, camera_weights, tuple(image_size))
         return torch.ops.polarbev.polar_sample(features, lidar2img, cells, heights, camera_weights, list(image_size))
     return reference.polar_sample(features, lidar2img, cells, heights, camera_weights, image_size=image_size)
@@ -77,7 +77,7 @@ def polar_to_cartesian(polar: torch.Tensor, sample_indices: torch.Tensor) -> tor
     """Bilinear polar -> Cartesian resampling with angular wrap: (B, C, X, Y). See
     :func:`polarbev.reference.polar_to_cartesian`."""
     if use_kernels(polar):
-        if _eager(polar):
+        if _skips_custom_op(polar):
             return eager.PolarToCartesian.apply(polar, sample_indices)
         return torch.ops.polarbev.polar_to_cartesian(polar, sample_indices)
     return reference.polar_to_cartesian(polar, sample_indices)

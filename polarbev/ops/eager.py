@@ -12,6 +12,7 @@ Shapes are those of :mod:`polarbev.reference`.
 from __future__ import annotations
 
 import torch
+from torch.autograd.function import FunctionCtx
 
 from polarbev.ops.determinism import deterministic
 
@@ -21,7 +22,15 @@ class PolarSample(torch.autograd.Function):
     cells (P, 2) m, heights (B, P) m, camera_weights (B, P, N) or None -> (B, P, C)."""
 
     @staticmethod
-    def forward(ctx, features, lidar2img, cells, heights, camera_weights, image_size):
+    def forward(
+        ctx: FunctionCtx,
+        features: torch.Tensor,
+        lidar2img: torch.Tensor,
+        cells: torch.Tensor,
+        heights: torch.Tensor,
+        camera_weights: torch.Tensor | None,
+        image_size: tuple[int, int],
+    ) -> torch.Tensor:
         from polarbev.kernels.polar_sample import polar_sample_forward
 
         ctx.save_for_backward(features, lidar2img, cells, heights, camera_weights)
@@ -29,7 +38,7 @@ class PolarSample(torch.autograd.Function):
         return polar_sample_forward(features, lidar2img, cells, heights, camera_weights, image_size)
 
     @staticmethod
-    def backward(ctx, grad_out):
+    def backward(ctx: FunctionCtx, grad_out: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
         from polarbev.kernels.polar_sample import polar_sample_backward
 
         features, lidar2img, cells, heights, camera_weights = ctx.saved_tensors
@@ -44,7 +53,7 @@ class PolarToCartesian(torch.autograd.Function):
     -> (B, C, X, Y)."""
 
     @staticmethod
-    def forward(ctx, polar, sample_indices):
+    def forward(ctx: FunctionCtx, polar: torch.Tensor, sample_indices: torch.Tensor) -> torch.Tensor:
         from polarbev.kernels.polar_to_cartesian import polar_to_cartesian_forward
 
         ctx.save_for_backward(sample_indices)
@@ -53,7 +62,7 @@ class PolarToCartesian(torch.autograd.Function):
         return polar_to_cartesian_forward(polar, sample_indices)
 
     @staticmethod
-    def backward(ctx, grad_out):
+    def backward(ctx: FunctionCtx, grad_out: torch.Tensor) -> tuple[torch.Tensor, None]:
         from polarbev.kernels.polar_to_cartesian import polar_to_cartesian_backward
 
         (sample_indices,) = ctx.saved_tensors
