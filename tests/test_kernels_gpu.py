@@ -12,6 +12,7 @@ import torch
 
 from polarbev import ops, reference
 from polarbev.ops.testing import (
+    check_deterministic_polar_sample,
     polar_sample_case,
     polar_sample_outputs,
     polar_to_cartesian_case,
@@ -64,13 +65,7 @@ def test_polar_sample_matches_float64_reference(batch, shape, dtype):
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=str)
 def test_polar_sample_deterministic_mode_is_bitwise_repeatable(dtype):
     case, grad_out, seed = sample_problem(4, "224x480", dtype)
-    atomic = polar_sample_outputs(ops.polar_sample, case, grad_out)
-    ops.set_deterministic(True)
-    first = polar_sample_outputs(ops.polar_sample, case, grad_out)
-    second = polar_sample_outputs(ops.polar_sample, case, grad_out)
-    for key in first:
-        assert torch.equal(first[key], second[key]), key
-        assert relative_error(first[key], atomic[key]) <= TOLERANCE[dtype], f"{key} seed={seed}"
+    check_deterministic_polar_sample(case, grad_out, TOLERANCE[dtype], seed)
 
 
 @pytest.mark.parametrize("deterministic", [False, True], ids=["atomic", "deterministic"])

@@ -37,6 +37,7 @@ else:
     from polarbev import ops, reference
     from polarbev.ops.oracle import load_oracle
     from polarbev.ops.testing import (
+        check_deterministic_polar_sample,
         polar_sample_case,
         polar_sample_outputs,
         polar_to_cartesian_case,
@@ -115,13 +116,7 @@ else:
         generator, seed = fresh_generator()
         case = polar_sample_case(2, 6, (5, 7), 20, 41, IMAGE, generator=generator)
         grad_out = torch.randn(2, 41, 20, generator=generator)
-        atomic = polar_sample_outputs(ops.polar_sample, case, grad_out)
-        ops.set_deterministic(True)
-        first = polar_sample_outputs(ops.polar_sample, case, grad_out)
-        second = polar_sample_outputs(ops.polar_sample, case, grad_out)
-        for key in first:
-            assert torch.equal(first[key], second[key]), key
-            assert relative_error(first[key], atomic[key]) <= 1e-6, f"{key} seed={seed}"
+        check_deterministic_polar_sample(case, grad_out, 1e-6, seed)
 
     def test_deterministic_backward_where_cameras_see_no_point_of_a_block():
         """Points on one ray, ordered as the model orders its polar cells: most cameras see no point

@@ -212,3 +212,20 @@ def polar_to_cartesian_outputs(
     out = function(leaf, indices if dtype is None else indices.to(dtype))
     out.backward(grad_out.to(out.dtype))
     return {"out": out.detach(), "grad_polar": leaf.grad}
+
+
+def check_deterministic_polar_sample(
+    case: PolarSampleCase, grad_out: torch.Tensor, tolerance: float, seed: int
+) -> None:
+    """Assert that ``ops.polar_sample`` in deterministic mode repeats bit for bit and stays within
+    ``tolerance`` (relative) of the atomic mode; leaves deterministic mode on (callers reset it)."""
+    from polarbev import ops
+
+    ops.set_deterministic(False)
+    atomic = polar_sample_outputs(ops.polar_sample, case, grad_out)
+    ops.set_deterministic(True)
+    first = polar_sample_outputs(ops.polar_sample, case, grad_out)
+    second = polar_sample_outputs(ops.polar_sample, case, grad_out)
+    for key in first:
+        assert torch.equal(first[key], second[key]), key
+        assert relative_error(first[key], atomic[key]) <= tolerance, f"{key} seed={seed}"
