@@ -14,4 +14,4 @@ python -c "import torch, triton; print('torch', torch.__version__, 'cuda', torch
 timeout ${TEST_TIMEOUT:-300} python -m pytest -q -m gpu tests/test_kernels_gpu.py -k "${TEST_FILTER:-not nothing}" -p no:cacheprovider -W ignore 2>&1 | tee "$OUT/gpu_tests.log" | tail -25
 timeout ${BENCH_TIMEOUT:-240} python bench/bench_ops.py --json "$OUT/bench_ops.json" --markdown "$OUT/bench_ops.md" 2>&1 | tee "$OUT/bench.log" | tail -30
 timeout ${PROFILE_TIMEOUT:-120} python bench/profile_host.py > "$OUT/profile_host.txt" 2>&1
-head -16 "$OUT/profile_host.txt"
+head -24 "$OUT/profile_host.txt"

@@ -47,6 +47,18 @@ def host_and_device_us(step: Callable[[], object]) -> tuple[float, float]:
     return host, start_event.elapsed_time(end_event) / CALLS * 1e3
 
 
+def print_cprofile(step: Callable[[], object], what: str, sort: str, rows: int) -> None:
+    """Print a cProfile of ``CALLS`` calls of ``step`` (of this thread only), sorted by ``sort``."""
+    profiler = cProfile.Profile()
+    profiler.enable()
+    for _ in range(CALLS):
+        step()
+    profiler.disable()
+    torch.cuda.synchronize()
+    print(f"\ncProfile of {CALLS} {what} (by {sort}):")
+    pstats.Stats(profiler).sort_stats(sort).print_stats(rows)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batch", type=int, default=1)
@@ -78,16 +90,53 @@ def main() -> None:
 
         return step
 
+    class Empty(torch.autograd.Function):
+        """An autograd function with polar_sample's inputs and output that launches nothing."""
+
+        @staticmethod
+        def forward(ctx, features, lidar2img, cells, heights, camera_weights, image_size):
+            ctx.save_for_backward(features, lidar2img, cells, heights, camera_weights)
+            return features.new_empty(grad.shape)
+
+        @staticmethod
+        def backward(ctx, grad_out):
+            features, _, _, heights, camera_weights = ctx.saved_tensors
+            return (
+                torch.empty_like(features),
+                None,
+                None,
+                torch.empty_like(heights),
+                torch.empty_like(camera_weights),
+                None,
+            )
+
+    def autotuned_forward() -> object:
+        sample_kernels._launch_forward._chosen.clear()  # the launcher then goes through the autotuner
+        return polar_sample_forward(*inputs, IMAGE)
+
+    def single_threaded(step: Callable[[], object]) -> Callable[[], object]:
+        def run() -> object:
+            with torch.autograd.set_multithreading_enabled(False):
+                return step()
+
+        return run
+
     worker = ThreadPoolExecutor(max_workers=1)  # like the autograd engine's device thread
     cheap = torch.randn(16, device="cuda", requires_grad=True)
     pieces: dict[str, Callable[[], object]] = {
         "launcher forward": no_grad(lambda: polar_sample_forward(*inputs, IMAGE)),
+        "launcher forward through the autotuner": no_grad(autotuned_forward),
         "launcher backward (atomic)": no_grad(lambda: polar_sample_backward(grad, *inputs, IMAGE)),
         "torch.ops forward (no grad)": no_grad(lambda: torch.ops.polarbev.polar_sample(*inputs, list(IMAGE))),
         "torch.ops backward op": no_grad(
             lambda: torch.ops.polarbev.polar_sample_backward(grad, *inputs, list(IMAGE), False)
         ),
         "ops.polar_sample fwd+bwd (eager function)": autograd_step(ops.polar_sample),
+        "ops.polar_sample fwd only (grad on)": lambda: ops.polar_sample(*inputs, image_size=IMAGE),
+        "ops.polar_sample fwd+bwd, backward on this thread": single_threaded(autograd_step(ops.polar_sample)),
+        "empty autograd function fwd+bwd (floor)": autograd_step(
+            lambda *tensors, image_size: Empty.apply(*tensors, image_size)
+        ),
         "torch.ops fwd+bwd (custom op autograd)": autograd_step(
             lambda *tensors, image_size: torch.ops.polarbev.polar_sample(*tensors, list(image_size))
         ),
@@ -100,23 +149,21 @@ def main() -> None:
         "torch.zeros of the feature gradient": lambda: torch.zeros(features.numel(), device="cuda"),
         "autograd.grad of x * 2 (floor)": lambda: torch.autograd.grad(cheap * 2, (cheap,), torch.ones_like(cheap)),
     }
-    print(f"{'piece':40s} {'host us':>10s} {'device us':>10s}")
+    print(f"{'piece':52s} {'host us':>10s} {'device us':>10s}")
     for name, step in pieces.items():
         host, device = host_and_device_us(step)
-        print(f"{name:40s} {host:10.1f} {device:10.1f}", flush=True)
+        print(f"{name:52s} {host:10.1f} {device:10.1f}", flush=True)
 
     for kernel in (sample_kernels._forward_kernel, sample_kernels._backward_kernel):
         print(f"autotuner's choice for {kernel.base_fn.__name__}: {kernel.best_config}")
 
-    profiler = cProfile.Profile()
-    backward = pieces["launcher backward (atomic)"]
-    profiler.enable()
-    for _ in range(CALLS):
-        backward()
-    profiler.disable()
-    torch.cuda.synchronize()
-    print(f"\ncProfile of {CALLS} backward launcher calls (by own time):")
-    pstats.Stats(profiler).sort_stats("tottime").print_stats(25)
+    print_cprofile(pieces["launcher backward (atomic)"], "backward launcher calls", "tottime", 25)
+    print_cprofile(
+        pieces["ops.polar_sample fwd+bwd, backward on this thread"],
+        "eager forward+backward steps, backward on this thread",
+        "cumtime",
+        45,
+    )
 
     step = pieces["ops.polar_sample fwd+bwd (eager function)"]
     with torch.profiler.profile(

@@ -20,7 +20,7 @@ import triton.language as tl
 
 from polarbev.reference.polar_sample import MIN_DEPTH
 
-from ._common import check_inputs, new_output, tuning_configs
+from ._common import TunedLauncher, check_inputs, new_output, tuning_configs
 from .segment_gather import gather_by_key
 
 _MIN_DEPTH = tl.constexpr(MIN_DEPTH)
@@ -28,12 +28,16 @@ _MIN_DEPTH = tl.constexpr(MIN_DEPTH)
 # BLOCK_P points x BLOCK_C (= next power of two of C) channels per program; the tuner picks per
 # (N, C, dtype). Candidates chosen from the sm_90 resource report (bench/compile_report.py): at C = 64
 # they fit the register file without spilling (the backward holds g and four tap tiles at once, so
-# it takes fewer points per warp than the forward).
+# it takes fewer points per warp than the forward). The last two forward candidates (fewer warps per
+# program, so the whole-block test that skips an unseen camera is cheaper) were added with that skip;
+# the tuner keeps them only where they are faster.
 _FORWARD_CONFIGS = [
     triton.Config({"BLOCK_P": 32}, num_warps=4),
     triton.Config({"BLOCK_P": 16}, num_warps=2),
     triton.Config({"BLOCK_P": 64}, num_warps=4),
     triton.Config({"BLOCK_P": 128}, num_warps=8),
+    triton.Config({"BLOCK_P": 16}, num_warps=1),
+    triton.Config({"BLOCK_P": 32}, num_warps=2),
 ]
 _BACKWARD_CONFIGS = [
     triton.Config({"BLOCK_P": 32}, num_warps=4),
@@ -112,7 +116,8 @@ def _tap_grid(fx, fy, visible, Hf, Wf):
 def _load_tap(cam_ptr, iy, ix, ok, Wf, C, offs_c, cmask):
     """[BLOCK_P, BLOCK_C] float32 features of one camera at pixels (iy, ix), zero where not ``ok``."""
     ptrs = cam_ptr + ((iy * Wf + ix) * C)[:, None] + offs_c[None, :]
-    return tl.load(ptrs, mask=ok[:, None] & cmask[None, :], other=0.0).to(tl.float32)
+    # the feature maps (a few MB) are read again by neighbouring points: keep them in L2
+    return tl.load(ptrs, mask=ok[:, None] & cmask[None, :], other=0.0, eviction_policy="evict_last").to(tl.float32)
 
 
 @triton.jit
@@ -171,7 +176,10 @@ def _forward_kernel(
             acc += (w * ax * ay)[:, None] * _load_tap(cam_ptr, y0 + 1, x0 + 1, ok_y1 & ok_x1, Wf, C, offs_c, cmask)
     rows = (b * P + offs_p).to(tl.int64)
     out_ptrs = out_ptr + rows[:, None] * C + offs_c[None, :]
-    tl.store(out_ptrs, acc.to(out_ptr.dtype.element_ty), mask=pmask[:, None] & cmask[None, :])
+    # the output is written once and not read here: stream it past L2
+    tl.store(
+        out_ptrs, acc.to(out_ptr.dtype.element_ty), mask=pmask[:, None] & cmask[None, :], eviction_policy="evict_first"
+    )
 
 
 @triton.autotune(configs=tuning_configs(_BACKWARD_CONFIGS), key=["N", "C", "ATOMIC"], reset_to_zero=["gfeat_ptr"])
@@ -240,6 +248,10 @@ def _backward_kernel(
     tl.store(gz_ptr + rows, grad_z.to(gz_ptr.dtype.element_ty), mask=pmask)
 
 
+_launch_forward = TunedLauncher(_forward_kernel)
+_launch_backward = TunedLauncher(_backward_kernel)
+
+
 def _geometry(features: torch.Tensor, image_size: tuple[int, int]) -> dict[str, float]:
     """Image size and feature stride arguments shared by both kernels."""
     height, width = image_size
@@ -249,6 +261,13 @@ def _geometry(features: torch.Tensor, image_size: tuple[int, int]) -> dict[str, 
         "sx": features.shape[3] / width,
         "sy": features.shape[2] / height,
     }
+
+
+def _dtypes(
+    features: torch.Tensor, heights: torch.Tensor, camera_weights: torch.Tensor | None
+) -> tuple[torch.dtype, torch.dtype, torch.dtype | None]:
+    """The dtypes that, with the shapes, pick a tuned config (part of the launchers' keys)."""
+    return features.dtype, heights.dtype, None if camera_weights is None else camera_weights.dtype
 
 
 def _prepare(
@@ -300,8 +319,9 @@ def polar_sample_forward(
     def grid(meta: dict) -> tuple[int, int]:
         return (triton.cdiv(points, meta["BLOCK_P"]), batch)
 
-    _forward_kernel[grid](
-        features, lidar2img, cells, heights, heights if camera_weights is None else camera_weights, out,
+    key = (cameras, channels, *_dtypes(features, heights, camera_weights))
+    _launch_forward(
+        grid, key, features, lidar2img, cells, heights, heights if camera_weights is None else camera_weights, out,
         points, cameras, feat_h, feat_w, channels, **_geometry(features, image_size),
         HAS_WEIGHTS=camera_weights is not None, BLOCK_C=triton.next_power_of_2(channels),
     )  # fmt: skip
@@ -349,8 +369,9 @@ def polar_sample_backward(
         def grid(meta: dict) -> tuple[int, int]:
             return (triton.cdiv(points, meta["BLOCK_P"]), batch)
 
-        _backward_kernel[grid](
-            grad_out.contiguous(), features, lidar2img, cells, heights,
+        key = (cameras, channels, deterministic, grad_out.dtype, *_dtypes(features, heights, camera_weights))
+        _launch_backward(
+            grid, key, grad_out.contiguous(), features, lidar2img, cells, heights,
             heights if camera_weights is None else camera_weights,
             grad_feat, grad_z, grad_z if grad_w is None else grad_w, keys, tap_w,
             points, cameras, feat_h, feat_w, channels, num_pixels, **_geometry(features, image_size),

@@ -17,7 +17,7 @@ import torch
 import triton
 import triton.language as tl
 
-from ._common import check_inputs, new_output, tuning_configs
+from ._common import TunedLauncher, check_inputs, new_output, tuning_configs
 from .segment_gather import gather_by_key
 
 _CONFIGS = [
@@ -110,6 +110,10 @@ def _taps_kernel(idx_ptr, keys_ptr, weights_ptr, S, A, R, r_top, BLOCK_S: tl.con
     tl.store(weights_ptr + 4 * offs_s + 3, w11, mask=smask)
 
 
+_launch_forward = TunedLauncher(_forward_kernel)
+_launch_backward = TunedLauncher(_backward_kernel)
+
+
 def _grid(maps: int, cells: int):
     def grid(meta: dict) -> tuple[int, int]:
         return (triton.cdiv(cells, meta["BLOCK_S"]), triton.cdiv(maps, meta["BLOCK_M"]))
@@ -134,7 +138,8 @@ def polar_to_cartesian_forward(polar: torch.Tensor, sample_indices: torch.Tensor
     if out.numel() == 0:
         return out
     maps, cells = batch * channels, out_x * out_y
-    _forward_kernel[_grid(maps, cells)](
+    _launch_forward(
+        _grid(maps, cells), (maps, cells, num_angular * num_radial, polar.dtype),
         polar.contiguous(), sample_indices.to(torch.float32).contiguous(), out,
         maps, cells, num_angular, num_radial, num_angular * num_radial, float(max(num_radial - 2, 0)),
     )  # fmt: skip
@@ -163,7 +168,8 @@ def polar_to_cartesian_backward(
     if not deterministic:
         grad = torch.zeros(polar_shape, dtype=torch.float32, device=device)
         if grad_out.numel() > 0:
-            _backward_kernel[_grid(maps, cells)](
+            _launch_backward(
+                _grid(maps, cells), (maps, cells, num_angular * num_radial, grad_out.dtype),
                 grad_out.contiguous(), indices, grad, maps, cells, num_angular, num_radial, num_angular * num_radial,
                 float(max(num_radial - 2, 0)),
             )  # fmt: skip

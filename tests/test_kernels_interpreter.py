@@ -80,6 +80,26 @@ else:
         ops.polar_sample(*case.args(), image_size=case.image_size)
         assert calls == [1]
 
+    def test_launches_after_the_first_skip_the_autotuner_and_write_every_output(monkeypatch):
+        """The first call of a key runs the autotuner; later calls of that key launch the kernel with
+        the chosen config directly, and still equal the reference on fresh (NaN-poisoned) outputs."""
+        generator, seed = fresh_generator()
+        channels = 11  # a key no other test uses, so the first call here is the key's first
+        cases = [polar_sample_case(1, 3, (4, 6), channels, 29, IMAGE, generator=generator) for _ in range(2)]
+        grads = [torch.randn(1, 29, channels, generator=generator) for _ in range(2)]
+        polar_sample_outputs(ops.polar_sample, cases[0], grads[0])
+        for launcher in (sample_kernels._launch_forward, sample_kernels._launch_backward):
+            assert any(key[1] == channels for key in launcher._chosen), launcher.kernel.base_fn.__name__
+
+        def no_autotuner(*args, **kwargs):
+            raise AssertionError("the autotuner ran for a key it had already tuned")
+
+        monkeypatch.setattr(type(sample_kernels._forward_kernel), "run", no_autotuner)
+        kernel = polar_sample_outputs(ops.polar_sample, cases[1], grads[1])
+        expected = polar_sample_outputs(reference.polar_sample, cases[1], grads[1], torch.float64)
+        for key, value in kernel.items():
+            assert relative_error(value, expected[key]) <= TOLERANCE[torch.float32], f"{key} seed={seed}"
+
     SAMPLE_CASES = {
         # name: (batch, cameras, (Hf, Wf), C, P, weights, dtype)
         "b2_n6_c60_p53": (2, 6, (5, 7), 60, 53, True, torch.float32),
