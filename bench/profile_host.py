@@ -15,6 +15,7 @@ import argparse
 import cProfile
 import math
 import pstats
+import sys
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -90,25 +91,39 @@ def main() -> None:
 
         return step
 
-    class Empty(torch.autograd.Function):
-        """An autograd function with polar_sample's inputs and output that launches nothing."""
+    def partial_function(real_forward: bool, real_backward: bool) -> Callable:
+        """polar_sample as an autograd function whose forward and/or backward launch nothing (they
+        only allocate their outputs), to see which half costs what on the engine's thread."""
 
-        @staticmethod
-        def forward(ctx, features, lidar2img, cells, heights, camera_weights, image_size):
-            ctx.save_for_backward(features, lidar2img, cells, heights, camera_weights)
-            return features.new_empty(grad.shape)
+        class Partial(torch.autograd.Function):
+            @staticmethod
+            def forward(ctx, features, lidar2img, cells, heights, camera_weights, image_size):
+                ctx.save_for_backward(features, lidar2img, cells, heights, camera_weights)
+                if real_forward:
+                    return polar_sample_forward(features, lidar2img, cells, heights, camera_weights, image_size)
+                return features.new_empty(grad.shape)
 
-        @staticmethod
-        def backward(ctx, grad_out):
-            features, _, _, heights, camera_weights = ctx.saved_tensors
-            return (
-                torch.empty_like(features),
-                None,
-                None,
-                torch.empty_like(heights),
-                torch.empty_like(camera_weights),
-                None,
-            )
+            @staticmethod
+            def backward(ctx, grad_out):
+                features, lidar2img, cells, heights, camera_weights = ctx.saved_tensors
+                if real_backward:
+                    grads = polar_sample_backward(grad_out, features, lidar2img, cells, heights, camera_weights, IMAGE)
+                else:
+                    grads = (torch.empty_like(features), torch.empty_like(heights), torch.empty_like(camera_weights))
+                return grads[0], None, None, grads[1], grads[2], None
+
+        return lambda *tensors, image_size: Partial.apply(*tensors, image_size)
+
+    def short_switch_interval(step: Callable[[], object]) -> Callable[[], object]:
+        def run() -> object:
+            interval = sys.getswitchinterval()
+            sys.setswitchinterval(1e-6)
+            try:
+                return step()
+            finally:
+                sys.setswitchinterval(interval)
+
+        return run
 
     def autotuned_forward() -> object:
         sample_kernels._launch_forward._chosen.clear()  # the launcher then goes through the autotuner
@@ -134,9 +149,11 @@ def main() -> None:
         "ops.polar_sample fwd+bwd (eager function)": autograd_step(ops.polar_sample),
         "ops.polar_sample fwd only (grad on)": lambda: ops.polar_sample(*inputs, image_size=IMAGE),
         "ops.polar_sample fwd+bwd, backward on this thread": single_threaded(autograd_step(ops.polar_sample)),
-        "empty autograd function fwd+bwd (floor)": autograd_step(
-            lambda *tensors, image_size: Empty.apply(*tensors, image_size)
-        ),
+        "autograd function fwd+bwd, nothing launched (floor)": autograd_step(partial_function(False, False)),
+        "autograd function fwd+bwd, forward launched only": autograd_step(partial_function(True, False)),
+        "autograd function fwd+bwd, backward launched only": autograd_step(partial_function(False, True)),
+        "autograd function fwd+bwd, both launched": autograd_step(partial_function(True, True)),
+        "ops.polar_sample fwd+bwd, switch interval 1 us": short_switch_interval(autograd_step(ops.polar_sample)),
         "torch.ops fwd+bwd (custom op autograd)": autograd_step(
             lambda *tensors, image_size: torch.ops.polarbev.polar_sample(*tensors, list(image_size))
         ),
@@ -147,6 +164,9 @@ def main() -> None:
         ).result(),
         "empty call in a worker thread (floor)": lambda: worker.submit(int).result(),
         "torch.zeros of the feature gradient": lambda: torch.zeros(features.numel(), device="cuda"),
+        "torch.zeros of the feature gradient, in a worker thread": lambda: worker.submit(
+            torch.zeros, features.numel(), device="cuda"
+        ).result(),
         "autograd.grad of x * 2 (floor)": lambda: torch.autograd.grad(cheap * 2, (cheap,), torch.ones_like(cheap)),
     }
     print(f"{'piece':52s} {'host us':>10s} {'device us':>10s}")
@@ -167,11 +187,13 @@ def main() -> None:
 
     step = pieces["ops.polar_sample fwd+bwd (eager function)"]
     with torch.profiler.profile(
-        activities=[torch.profiler.ProfilerActivity.CPU, torch.profiler.ProfilerActivity.CUDA]
+        activities=[torch.profiler.ProfilerActivity.CPU, torch.profiler.ProfilerActivity.CUDA],
+        schedule=torch.profiler.schedule(wait=2, warmup=3, active=20),  # the profiler's own start-up left out
     ) as prof:
-        for _ in range(20):
+        for _ in range(25):
             step()
-        torch.cuda.synchronize()
+            torch.cuda.synchronize()
+            prof.step()
     print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=25))
 
 
