@@ -6,7 +6,9 @@ backward, and the kernels in deterministic mode; fp32 and bf16; B = 1 and 4; at 
 default shape (6 cameras, 28 x 60 x 64 features, 400 x 100 polar cells, 224 x 480 input; the
 200 x 200 Cartesian grid). Inputs rotate among several sets so that the timings do not run
 from L2. Each case is timed eagerly (what a Python loop sees, host launch work included) and as
-replays of a CUDA graph of the same steps (device time only). The ideal forward time is the
+replays of a CUDA graph of the same steps (device time only); forward+backward also eagerly with
+the autograd engine running the backward on the calling thread rather than on its CUDA device
+thread (where the Python of an autograd function's backward runs slower). The ideal forward time is the
 bytes of its inputs read once plus its output written once, at the device-to-device copy
 bandwidth measured in the same run.
 
@@ -30,6 +32,7 @@ import triton
 from triton.testing import do_bench
 
 from polarbev import ops, reference
+from polarbev.atomic import atomic_write_text
 from polarbev.config import BEVGridConfig
 from polarbev.geometry import cartesian_to_polar_indices, polar_cell_centres
 from polarbev.ops.testing import polar_sample_case, polar_to_cartesian_case
@@ -114,6 +117,17 @@ def eager_ms(steps: list[Callable[[], None]]) -> float:
     return median_ms(lambda: next(rotation)())
 
 
+def backward_on_calling_thread(step: Callable[[], None]) -> Callable[[], None]:
+    """``step`` with the autograd engine running the backward on the calling thread
+    (``torch.autograd.set_multithreading_enabled(False)``) instead of its CUDA device thread."""
+
+    def run() -> None:
+        with torch.autograd.set_multithreading_enabled(False):
+            step()
+
+    return run
+
+
 def graph_ms(steps: list[Callable[[], None]]) -> float | None:
     """Median device time of one step with every step replayed from one CUDA graph, so the host's
     launch work is out of the number; None (with a note) when the step cannot be captured."""
@@ -149,7 +163,7 @@ def resample_inputs(batch: int, dtype: torch.dtype) -> list[tuple]:
 
 def run_variants(make_step: Callable, function: dict, sets: list, backward: bool) -> dict[str, float | None]:
     """Eager and graph-replayed times of the reference, the kernels (atomic backward) and, with a
-    backward, deterministic mode."""
+    backward, deterministic mode, and both eager with the backward on the calling thread."""
     times: dict[str, float | None] = {}
     variants = [("reference", function["reference"], False), ("triton", function["triton"], False)]
     if backward:
@@ -158,6 +172,8 @@ def run_variants(make_step: Callable, function: dict, sets: list, backward: bool
         ops.set_deterministic(deterministic)
         steps = [make_step(implementation, inputs, backward) for inputs in sets]
         times[f"{name}_ms"] = eager_ms(steps)
+        if backward and not deterministic:
+            times[f"{name}_calling_thread_ms"] = eager_ms([backward_on_calling_thread(step) for step in steps])
         times[f"{name}_graph_ms"] = graph_ms(steps)
     ops.set_deterministic(False)
     return times
@@ -197,8 +213,9 @@ def markdown(results: dict) -> str:
         f"Copy bandwidth (read + write, 1 GiB device-to-device): {results['copy_bandwidth_gbs']:.0f} GB/s.",
         "",
         "| op | dtype | B | pass | reference ms | triton ms | speed-up | reference graph ms | triton graph ms "
-        "| graph speed-up | deterministic ms (graph) | ideal ms | graph x ideal |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| graph speed-up | deterministic ms (graph) | ideal ms | graph x ideal "
+        "| calling-thread backward: reference / triton ms | speed-up |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for row in results["rows"]:
         deterministic = row.get("triton_deterministic_ms")
@@ -210,6 +227,9 @@ def markdown(results: dict) -> str:
         cells += [_ms(row["reference_ms"]), _ms(row["triton_ms"]), _ratio(row["reference_ms"], row["triton_ms"])]
         cells += [_ms(row.get("reference_graph_ms")), _ms(graph), _ratio(row.get("reference_graph_ms"), graph)]
         cells += [deterministic_cell, "" if ideal is None else f"{ideal:.4f}", _ratio(graph, ideal)]
+        calling_reference, calling_triton = row.get("reference_calling_thread_ms"), row.get("triton_calling_thread_ms")
+        calling_cell = "" if calling_triton is None else f"{calling_reference:.3f} / {calling_triton:.3f}"
+        cells += [calling_cell, _ratio(calling_reference, calling_triton)]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -243,11 +263,9 @@ def main() -> None:
                 row.update(run_variants(resample_step, resample, sets, backward))
                 results["rows"].append(row)
                 print(row, flush=True)
-    with open(args.json, "w") as handle:
-        json.dump(results, handle, indent=2)
+    atomic_write_text(args.json, json.dumps(results, indent=2))
     table = markdown(results)
-    with open(args.markdown, "w") as handle:
-        handle.write(table)
+    atomic_write_text(args.markdown, table)
     print(table)
 
 

@@ -270,14 +270,18 @@ def _dtypes(
     return features.dtype, heights.dtype, None if camera_weights is None else camera_weights.dtype
 
 
-def _prepare(
+def prepare_inputs(
     features: torch.Tensor,
     lidar2img: torch.Tensor,
     cells: torch.Tensor,
     heights: torch.Tensor,
     camera_weights: torch.Tensor | None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
-    """Contiguous inputs on one device; lidar2img and cells in float32."""
+    """The launchers' inputs made contiguous, lidar2img and cells in float32, after checking the device.
+
+    Callers that keep the prepared tensors (the eager autograd function saves them for its
+    backward) can pass them back with ``prepared=True`` and skip this work.
+    """
     check_inputs(features, lidar2img, cells, heights, *([] if camera_weights is None else [camera_weights]))
     return (
         features.contiguous(),
@@ -295,6 +299,8 @@ def polar_sample_forward(
     heights: torch.Tensor,
     camera_weights: torch.Tensor | None,
     image_size: tuple[int, int],
+    *,
+    prepared: bool = False,
 ) -> torch.Tensor:
     """Fused forward of :func:`polarbev.reference.polar_sample`.
 
@@ -305,11 +311,15 @@ def polar_sample_forward(
         heights: (B, P) cell z metres.
         camera_weights: (B, P, N) or None.
         image_size: (H, W) input pixels.
+        prepared: the inputs come from :func:`prepare_inputs` already.
 
     Returns:
         (B, P, C) in the dtype of ``features``.
     """
-    features, lidar2img, cells, heights, camera_weights = _prepare(features, lidar2img, cells, heights, camera_weights)
+    if not prepared:
+        features, lidar2img, cells, heights, camera_weights = prepare_inputs(
+            features, lidar2img, cells, heights, camera_weights
+        )
     batch, cameras, feat_h, feat_w, channels = features.shape
     points = cells.shape[0]
     out = new_output((batch, points, channels), features.dtype, features.device)
@@ -338,6 +348,8 @@ def polar_sample_backward(
     image_size: tuple[int, int],
     *,
     deterministic: bool = False,
+    prepared: bool = False,
+    float32_grad_features: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
     """Gradients of :func:`polar_sample_forward` with respect to features, heights and camera weights.
 
@@ -345,12 +357,18 @@ def polar_sample_backward(
         grad_out: (B, P, C) gradient of the output.
         deterministic: sum the feature gradient in a fixed order (no atomics) instead of scattering
             it with float32 atomics; costs a sort of the B*N*P*4 taps and a gather pass.
+        prepared: the inputs come from :func:`prepare_inputs` already.
+        float32_grad_features: return the feature gradient in float32, as accumulated, instead of
+            converting it to the features' dtype (the autograd engine converts it, without Python).
 
     Returns:
         grad_features (B, N, Hf, Wf, C), grad_heights (B, P), grad_camera_weights (B, P, N) or None,
-        each in the dtype of its input.
+        each in the dtype of its input (grad_features in float32 with ``float32_grad_features``).
     """
-    features, lidar2img, cells, heights, camera_weights = _prepare(features, lidar2img, cells, heights, camera_weights)
+    if not prepared:
+        features, lidar2img, cells, heights, camera_weights = prepare_inputs(
+            features, lidar2img, cells, heights, camera_weights
+        )
     batch, cameras, feat_h, feat_w, channels = features.shape
     points = cells.shape[0]
     device = features.device
@@ -362,7 +380,7 @@ def polar_sample_backward(
         keys = torch.empty((batch, cameras, points, 4), dtype=torch.int32, device=device)
         tap_w = new_output((batch, cameras, points, 4), torch.float32, device)
     else:
-        grad_feat = torch.zeros((num_pixels, channels), dtype=torch.float32, device=device)
+        grad_feat = torch.zeros(features.shape, dtype=torch.float32, device=device)
         keys = tap_w = grad_feat
     if grad_z.numel() > 0:
 
@@ -382,5 +400,6 @@ def polar_sample_backward(
         entries = torch.arange(keys.numel(), device=device)
         rows = (entries // (cameras * points * 4)) * points + (entries // 4) % points
         grad_feat = gather_by_key(keys.reshape(-1), rows, tap_w.reshape(-1), grad_out.reshape(-1, channels), num_pixels)
-    grad_features = grad_feat.reshape(features.shape).to(features.dtype)
+        grad_feat = grad_feat.view(features.shape)
+    grad_features = grad_feat if float32_grad_features else grad_feat.to(features.dtype)
     return grad_features, grad_z, grad_w

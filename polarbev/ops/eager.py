@@ -31,20 +31,24 @@ class PolarSample(torch.autograd.Function):
         camera_weights: torch.Tensor | None,
         image_size: tuple[int, int],
     ) -> torch.Tensor:
-        from polarbev.kernels.polar_sample import polar_sample_forward
+        from polarbev.kernels.polar_sample import polar_sample_forward, prepare_inputs
 
-        ctx.save_for_backward(features, lidar2img, cells, heights, camera_weights)
+        prepared = prepare_inputs(features, lidar2img, cells, heights, camera_weights)
+        ctx.save_for_backward(*prepared)
         ctx.image_size = image_size
-        return polar_sample_forward(features, lidar2img, cells, heights, camera_weights, image_size)
+        return polar_sample_forward(*prepared, image_size, prepared=True)
 
     @staticmethod
     def backward(ctx: FunctionCtx, grad_out: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
         from polarbev.kernels.polar_sample import polar_sample_backward
 
-        features, lidar2img, cells, heights, camera_weights = ctx.saved_tensors
+        # The backward runs on the autograd engine's device thread, where Python is slower than on
+        # the caller's: the prepared inputs are reused, and the float32 feature gradient is left
+        # for the engine to convert to the features' dtype.
         grad_f, grad_z, grad_w = polar_sample_backward(
-            grad_out, features, lidar2img, cells, heights, camera_weights, ctx.image_size, deterministic=deterministic()
-        )
+            grad_out, *ctx.saved_tensors, ctx.image_size, deterministic=deterministic(), prepared=True,
+            float32_grad_features=True,
+        )  # fmt: skip
         return grad_f, None, None, grad_z, grad_w, None
 
 
@@ -58,7 +62,6 @@ class PolarToCartesian(torch.autograd.Function):
 
         ctx.save_for_backward(sample_indices)
         ctx.polar_shape = tuple(polar.shape)
-        ctx.dtype = polar.dtype
         return polar_to_cartesian_forward(polar, sample_indices)
 
     @staticmethod
@@ -67,4 +70,4 @@ class PolarToCartesian(torch.autograd.Function):
 
         (sample_indices,) = ctx.saved_tensors
         grad = polar_to_cartesian_backward(grad_out, sample_indices, ctx.polar_shape, deterministic=deterministic())
-        return grad.to(ctx.dtype), None
+        return grad, None  # float32: the autograd engine converts it to the polar map's dtype
