@@ -21,8 +21,10 @@ from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 
 import torch
+from bench_ops import backward_on_calling_thread
 from polarbev.kernels import polar_sample as sample_kernels
 from polarbev.kernels.polar_sample import polar_sample_backward, polar_sample_forward
+from torch.autograd.function import FunctionCtx
 
 from polarbev import ops, reference
 from polarbev.geometry import polar_cell_centres
@@ -97,14 +99,22 @@ def main() -> None:
 
         class Partial(torch.autograd.Function):
             @staticmethod
-            def forward(ctx, features, lidar2img, cells, heights, camera_weights, image_size):
+            def forward(
+                ctx: FunctionCtx,
+                features: torch.Tensor,
+                lidar2img: torch.Tensor,
+                cells: torch.Tensor,
+                heights: torch.Tensor,
+                camera_weights: torch.Tensor,
+                image_size: tuple[int, int],
+            ) -> torch.Tensor:
                 ctx.save_for_backward(features, lidar2img, cells, heights, camera_weights)
                 if real_forward:
                     return polar_sample_forward(features, lidar2img, cells, heights, camera_weights, image_size)
                 return features.new_empty(grad.shape)
 
             @staticmethod
-            def backward(ctx, grad_out):
+            def backward(ctx: FunctionCtx, grad_out: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
                 features, lidar2img, cells, heights, camera_weights = ctx.saved_tensors
                 if real_backward:
                     grads = polar_sample_backward(grad_out, features, lidar2img, cells, heights, camera_weights, IMAGE)
@@ -129,15 +139,9 @@ def main() -> None:
         sample_kernels._launch_forward._chosen.clear()  # the launcher then goes through the autotuner
         return polar_sample_forward(*inputs, IMAGE)
 
-    def single_threaded(step: Callable[[], object]) -> Callable[[], object]:
-        def run() -> object:
-            with torch.autograd.set_multithreading_enabled(False):
-                return step()
-
-        return run
-
     worker = ThreadPoolExecutor(max_workers=1)  # like the autograd engine's device thread
     cheap = torch.randn(16, device="cuda", requires_grad=True)
+    eager_step = autograd_step(ops.polar_sample)
     pieces: dict[str, Callable[[], object]] = {
         "launcher forward": no_grad(lambda: polar_sample_forward(*inputs, IMAGE)),
         "launcher forward through the autotuner": no_grad(autotuned_forward),
@@ -146,9 +150,9 @@ def main() -> None:
         "torch.ops backward op": no_grad(
             lambda: torch.ops.polarbev.polar_sample_backward(grad, *inputs, list(IMAGE), False)
         ),
-        "ops.polar_sample fwd+bwd (eager function)": autograd_step(ops.polar_sample),
+        "ops.polar_sample fwd+bwd (eager function)": eager_step,
         "ops.polar_sample fwd only (grad on)": lambda: ops.polar_sample(*inputs, image_size=IMAGE),
-        "ops.polar_sample fwd+bwd, backward on this thread": single_threaded(autograd_step(ops.polar_sample)),
+        "ops.polar_sample fwd+bwd, backward on this thread": backward_on_calling_thread(eager_step),
         "autograd function fwd+bwd, nothing launched (floor)": autograd_step(partial_function(False, False)),
         "autograd function fwd+bwd, forward launched only": autograd_step(partial_function(True, False)),
         "autograd function fwd+bwd, backward launched only": autograd_step(partial_function(False, True)),
