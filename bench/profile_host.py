@@ -19,6 +19,7 @@ import sys
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
+from typing import Any
 
 import torch
 from bench_ops import backward_on_calling_thread
@@ -99,19 +100,13 @@ def main() -> None:
 
         class Partial(torch.autograd.Function):
             @staticmethod
-            def forward(
-                ctx: FunctionCtx,
-                features: torch.Tensor,
-                lidar2img: torch.Tensor,
-                cells: torch.Tensor,
-                heights: torch.Tensor,
-                camera_weights: torch.Tensor,
-                image_size: tuple[int, int],
-            ) -> torch.Tensor:
-                ctx.save_for_backward(features, lidar2img, cells, heights, camera_weights)
+            def forward(ctx: FunctionCtx, *tensors_and_size: Any) -> torch.Tensor:
+                """polar_sample's arguments: the five input tensors, then the image size."""
+                tensors = tensors_and_size[:5]
+                ctx.save_for_backward(*tensors)
                 if real_forward:
-                    return polar_sample_forward(features, lidar2img, cells, heights, camera_weights, image_size)
-                return features.new_empty(grad.shape)
+                    return polar_sample_forward(*tensors_and_size)
+                return tensors[0].new_empty(grad.shape)
 
             @staticmethod
             def backward(ctx: FunctionCtx, grad_out: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
