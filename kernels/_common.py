@@ -8,6 +8,7 @@ from typing import Any
 
 import torch
 import triton
+from triton.runtime import driver
 from triton.runtime.autotuner import Autotuner
 
 KERNEL_DTYPES = (torch.float32, torch.float16, torch.bfloat16)
@@ -45,25 +46,101 @@ def check_inputs(*tensors: torch.Tensor) -> None:
             )
 
 
-class TunedLauncher:
-    """Launches an autotuned kernel, skipping the autotuner once it has chosen a config for a key.
+def direct_launch_enabled() -> bool:
+    """False when ``POLARBEV_DIRECT_LAUNCH=0``: tuned kernels then always launch through Triton's JIT."""
+    return os.environ.get("POLARBEV_DIRECT_LAUNCH", "1") != "0"
 
-    ``triton.autotune`` rebuilds argument dicts and its cache key on every call: tens of µs of
-    Python per launch, which is most of an eager step at small batch. After the first call with a
-    given ``key`` (which runs the autotuner), calls with that key launch the JIT function directly
-    with the config the autotuner chose. ``key`` must determine the autotuner's own key (its key
-    arguments and the dtypes of the tensor arguments); any config gives the same result, so a
-    coarser key would only cost speed.
+
+def _specialization(value: Any, is_constexpr: bool) -> Any:
+    """What of one argument Triton compiles into a kernel.
+
+    Constexprs by value; tensors by dtype, device and 16-byte alignment; integers by whether they
+    equal 1, are divisible by 16 and fit in 32 or 64 signed bits; floats by type. Triton
+    specialises on no more than this, so two calls with equal tuples of these run the same
+    compiled kernel.
+    """
+    if is_constexpr or value is None or isinstance(value, bool):
+        return value
+    if isinstance(value, torch.Tensor):
+        return value.dtype, value.device, value.data_ptr() % 16 == 0
+    if isinstance(value, int):
+        return value == 1, value % 16 == 0, -(2**31) <= value < 2**31, value < 2**63
+    return type(value)
+
+
+def _hook_installed(hook: Any) -> bool:
+    """True for a launch hook that would run: a callable, or a Triton ``HookChain`` with calls in it."""
+    return hook is not None and bool(getattr(hook, "calls", True))
+
+
+def _launch_hooks_set() -> bool:
+    """True when a Triton launch hook (a profiler's) is installed: those see only JIT launches."""
+    runtime = triton.knobs.runtime
+    return _hook_installed(runtime.launch_enter_hook) or _hook_installed(runtime.launch_exit_hook)
+
+
+def _exposes_launcher(compiled: Any) -> bool:
+    """True when a compiled kernel has the launcher and handles the direct launch calls."""
+    return all(hasattr(compiled, name) for name in ("run", "function", "packed_metadata"))
+
+
+class TunedLauncher:
+    """Launches an autotuned kernel, skipping the autotuner and Triton's JIT once a key is tuned.
+
+    ``triton.autotune`` rebuilds argument dicts and its cache key on every call, and Triton's JIT
+    then binds and specialises every argument, hashes a cache key and looks the kernel up: tens of
+    µs of Python per launch, which is most of an eager step at small batch (and more on the
+    autograd engine's device thread, where the backward runs).
+
+    - The first call with a given ``key`` runs the autotuner.
+    - Later calls with that key go through the JIT once per argument specialisation
+      (:func:`_specialization`) and device, with the config the autotuner chose, and keep the
+      compiled kernel the JIT returns.
+    - Calls that match a kept kernel call its launcher (``CompiledKernel.run``) directly.
+
+    ``key`` must determine the autotuner's own key (its key arguments and the dtypes of the tensor
+    arguments); any config gives the same result, so a coarser key would only cost speed.
+
+    The direct launch needs Triton's ``knobs`` and a ``CompiledKernel.run`` launcher (Triton 3.4
+    and later). Without them, in the interpreter, while a launch hook is installed, or with
+    ``POLARBEV_DIRECT_LAUNCH=0``, every later call launches through the JIT with the chosen config.
     """
 
     def __init__(self, kernel: Autotuner) -> None:
         self.kernel = kernel
+        self.direct = hasattr(triton, "knobs") and not interpreting() and direct_launch_enabled()
         self._chosen: dict[tuple, dict[str, Any]] = {}
+        self._compiled: dict[tuple, Any] = {}
+        if self.direct:
+            self._arg_names: list[str] = list(kernel.fn.arg_names)
+            self._constexpr_flags = [param.is_constexpr for param in kernel.fn.params]
 
     def __call__(self, grid: Callable[[dict], tuple[int, ...]], key: tuple, *args: Any, **kwargs: Any) -> None:
         chosen = self._chosen.get(key)
         if chosen is None:
             self.kernel[grid](*args, **kwargs)
-            self._chosen[key] = self.kernel.best_config.all_kwargs()
-        else:
+            chosen = self.kernel.best_config.all_kwargs()
+            self._chosen[key] = chosen
+            return
+        if not self.direct or _launch_hooks_set():
             self.kernel.fn[grid](*args, **kwargs, **chosen)
+            return
+        named = dict(zip(self._arg_names, args, strict=False))
+        named.update(kwargs)
+        named.update(chosen)
+        values = tuple(named[name] for name in self._arg_names)
+        device = driver.active.get_current_device()
+        compiled_key = (key, device, *map(_specialization, values, self._constexpr_flags))
+        compiled = self._compiled.get(compiled_key)
+        if compiled is None:
+            compiled = self.kernel.fn[grid](*args, **kwargs, **chosen)
+            if _exposes_launcher(compiled):
+                self._compiled[compiled_key] = compiled
+            else:
+                self.direct = False  # a Triton whose compiled kernels do not expose their launcher
+            return
+        grid_x, grid_y, grid_z = (*grid(named), 1, 1)[:3]
+        stream = driver.active.get_current_stream(device)
+        compiled.run(
+            grid_x, grid_y, grid_z, stream, compiled.function, compiled.packed_metadata, None, None, None, *values
+        )

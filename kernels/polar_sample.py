@@ -14,6 +14,8 @@ everything per point in registers: no (B, N, P, C) intermediate exists in either
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import torch
 import triton
 import triton.language as tl
@@ -338,6 +340,38 @@ def polar_sample_forward(
     return out
 
 
+class GradientBuffers(NamedTuple):
+    """The outputs of an atomic backward: feature gradient (B, N, Hf, Wf, C) float32 zeros (the
+    atomics add into it), height gradient (B, P) and camera-weight gradient (B, P, N) or None,
+    unwritten, in the dtypes of the heights and the camera weights."""
+
+    grad_features: torch.Tensor
+    grad_heights: torch.Tensor
+    grad_camera_weights: torch.Tensor | None
+
+
+def _new_small_gradients(
+    heights: torch.Tensor, camera_weights: torch.Tensor | None
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Unwritten (B, P) height and (B, P, N) camera-weight gradient buffers (None without weights)."""
+    grad_z = new_output(tuple(heights.shape), heights.dtype, heights.device)
+    if camera_weights is None:
+        return grad_z, None
+    return grad_z, new_output(tuple(camera_weights.shape), camera_weights.dtype, camera_weights.device)
+
+
+def gradient_buffers(
+    features: torch.Tensor, heights: torch.Tensor, camera_weights: torch.Tensor | None
+) -> GradientBuffers:
+    """Allocate the atomic backward's outputs for these (prepared) inputs.
+
+    The eager autograd function allocates them in its forward: on the calling thread that costs
+    a few µs, on the autograd engine's device thread (where the backward runs) several times more.
+    """
+    grad_z, grad_w = _new_small_gradients(heights, camera_weights)
+    return GradientBuffers(torch.zeros(features.shape, dtype=torch.float32, device=features.device), grad_z, grad_w)
+
+
 def polar_sample_backward(
     grad_out: torch.Tensor,
     features: torch.Tensor,
@@ -350,6 +384,7 @@ def polar_sample_backward(
     deterministic: bool = False,
     prepared: bool = False,
     float32_grad_features: bool = False,
+    buffers: GradientBuffers | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
     """Gradients of :func:`polar_sample_forward` with respect to features, heights and camera weights.
 
@@ -360,6 +395,8 @@ def polar_sample_backward(
         prepared: the inputs come from :func:`prepare_inputs` already.
         float32_grad_features: return the feature gradient in float32, as accumulated, instead of
             converting it to the features' dtype (the autograd engine converts it, without Python).
+        buffers: the atomic backward's outputs allocated already (:func:`gradient_buffers`, for these
+            inputs; each set is used once); ignored in deterministic mode.
 
     Returns:
         grad_features (B, N, Hf, Wf, C), grad_heights (B, P), grad_camera_weights (B, P, N) or None,
@@ -373,14 +410,13 @@ def polar_sample_backward(
     points = cells.shape[0]
     device = features.device
     num_pixels = batch * cameras * feat_h * feat_w
-    grad_z = new_output((batch, points), heights.dtype, device)
-    grad_w = None if camera_weights is None else new_output(tuple(camera_weights.shape), camera_weights.dtype, device)
     if deterministic:
+        grad_z, grad_w = _new_small_gradients(heights, camera_weights)
         grad_feat = torch.zeros(1, dtype=torch.float32, device=device)  # unused; a real pointer for the launcher
         keys = torch.empty((batch, cameras, points, 4), dtype=torch.int32, device=device)
         tap_w = new_output((batch, cameras, points, 4), torch.float32, device)
     else:
-        grad_feat = torch.zeros(features.shape, dtype=torch.float32, device=device)
+        grad_feat, grad_z, grad_w = buffers or gradient_buffers(features, heights, camera_weights)
         keys = tap_w = grad_feat
     if grad_z.numel() > 0:
 

@@ -100,6 +100,22 @@ else:
         for key, value in kernel.items():
             assert relative_error(value, expected[key]) <= TOLERANCE[torch.float32], f"{key} seed={seed}"
 
+    def test_a_second_backward_through_the_graph_writes_fresh_gradients():
+        """The eager function allocates the atomic backward's outputs in its forward; a second
+        backward through the same graph (retain_graph) must not add into the first one's."""
+        generator, seed = fresh_generator()
+        case = polar_sample_case(2, 3, (4, 6), 10, 31, IMAGE, generator=generator)
+        grad_out = torch.randn(2, 31, 10, generator=generator)
+        expected = polar_sample_outputs(reference.polar_sample, case, grad_out, torch.float64)
+        inputs = [t.detach().requires_grad_() for t in (case.features, case.heights, case.camera_weights)]
+        features, heights, weights = inputs
+        out = ops.polar_sample(features, case.lidar2img, case.cells, heights, weights, image_size=case.image_size)
+        first = torch.autograd.grad(out, inputs, grad_out, retain_graph=True)
+        second = torch.autograd.grad(out, inputs, grad_out)
+        for name, grad_first, grad_second in zip(("features", "heights", "camera_weights"), first, second, strict=True):
+            for grad in (grad_first, grad_second):
+                assert relative_error(grad, expected[f"grad_{name}"]) <= TOLERANCE[torch.float32], f"{name} {seed=}"
+
     SAMPLE_CASES = {
         # name: (batch, cameras, (Hf, Wf), C, P, weights, dtype)
         "b2_n6_c60_p53": (2, 6, (5, 7), 60, 53, True, torch.float32),

@@ -31,11 +31,16 @@ class PolarSample(torch.autograd.Function):
         camera_weights: torch.Tensor | None,
         image_size: tuple[int, int],
     ) -> torch.Tensor:
-        from polarbev.kernels.polar_sample import polar_sample_forward, prepare_inputs
+        from polarbev.kernels.polar_sample import gradient_buffers, polar_sample_forward, prepare_inputs
 
         prepared = prepare_inputs(features, lidar2img, cells, heights, camera_weights)
         ctx.save_for_backward(*prepared)
         ctx.image_size = image_size
+        # The backward runs on the autograd engine's device thread, where allocating is several
+        # times slower than here: the atomic backward's outputs are allocated now (a features-sized
+        # float32 buffer held until the backward), and taken by the first backward that runs.
+        needs_buffers = any(ctx.needs_input_grad) and not deterministic()
+        ctx.buffers = gradient_buffers(prepared[0], prepared[3], prepared[4]) if needs_buffers else None
         return polar_sample_forward(*prepared, image_size, prepared=True)
 
     @staticmethod
@@ -43,11 +48,13 @@ class PolarSample(torch.autograd.Function):
         from polarbev.kernels.polar_sample import polar_sample_backward
 
         # The backward runs on the autograd engine's device thread, where Python is slower than on
-        # the caller's: the prepared inputs are reused, and the float32 feature gradient is left
-        # for the engine to convert to the features' dtype.
+        # the caller's: the prepared inputs and buffers are reused, and the float32 feature
+        # gradient is left for the engine to convert to the features' dtype. A second backward
+        # through the same graph (retain_graph) allocates its own buffers.
+        buffers, ctx.buffers = ctx.buffers, None
         grad_f, grad_z, grad_w = polar_sample_backward(
             grad_out, *ctx.saved_tensors, ctx.image_size, deterministic=deterministic(), prepared=True,
-            float32_grad_features=True,
+            float32_grad_features=True, buffers=buffers,
         )  # fmt: skip
         return grad_f, None, None, grad_z, grad_w, None
 
