@@ -130,6 +130,22 @@ def main() -> None:
 
         return run
 
+    def through_the_jit(step: Callable[[], object]) -> Callable[[], object]:
+        """``step`` with the tuned launchers' direct launch off: every launch goes through Triton's JIT."""
+        launchers = (sample_kernels._launch_forward, sample_kernels._launch_backward)
+
+        def run() -> object:
+            direct = [launcher.direct for launcher in launchers]
+            for launcher in launchers:
+                launcher.direct = False
+            try:
+                return step()
+            finally:
+                for launcher, was_direct in zip(launchers, direct, strict=True):
+                    launcher.direct = was_direct
+
+        return run
+
     def autotuned_forward() -> object:
         sample_kernels._launch_forward._chosen.clear()  # the launcher then goes through the autotuner
         return polar_sample_forward(*inputs, IMAGE)
@@ -139,14 +155,19 @@ def main() -> None:
     eager_step = autograd_step(ops.polar_sample)
     pieces: dict[str, Callable[[], object]] = {
         "launcher forward": no_grad(lambda: polar_sample_forward(*inputs, IMAGE)),
+        "launcher forward through the JIT": through_the_jit(no_grad(lambda: polar_sample_forward(*inputs, IMAGE))),
         "launcher forward through the autotuner": no_grad(autotuned_forward),
         "launcher backward (atomic)": no_grad(lambda: polar_sample_backward(grad, *inputs, IMAGE)),
+        "launcher backward through the JIT": through_the_jit(
+            no_grad(lambda: polar_sample_backward(grad, *inputs, IMAGE))
+        ),
         "torch.ops forward (no grad)": no_grad(lambda: torch.ops.polarbev.polar_sample(*inputs, list(IMAGE))),
         "torch.ops backward op": no_grad(
             lambda: torch.ops.polarbev.polar_sample_backward(grad, *inputs, list(IMAGE), False)
         ),
         "ops.polar_sample fwd+bwd (eager function)": eager_step,
         "ops.polar_sample fwd only (grad on)": lambda: ops.polar_sample(*inputs, image_size=IMAGE),
+        "ops.polar_sample fwd+bwd, launches through the JIT": through_the_jit(eager_step),
         "ops.polar_sample fwd+bwd, backward on this thread": backward_on_calling_thread(eager_step),
         "autograd function fwd+bwd, nothing launched (floor)": autograd_step(partial_function(False, False)),
         "autograd function fwd+bwd, forward launched only": autograd_step(partial_function(True, False)),
