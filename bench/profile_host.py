@@ -94,9 +94,13 @@ def main() -> None:
 
         return step
 
-    def partial_function(real_forward: bool, real_backward: bool) -> Callable:
-        """polar_sample as an autograd function whose forward and/or backward launch nothing (they
-        only allocate their outputs), to see which half costs what on the engine's thread."""
+    def partial_function(forward: str, backward: str) -> Callable:
+        """polar_sample as an autograd function whose forward and backward each launch the Triton
+        kernel ("triton"), one fill kernel in the output's place ("aten"), or nothing (they only
+        allocate their outputs: "none"), to see which half costs what on the engine's thread."""
+
+        def allocate(like: torch.Tensor, shape: torch.Size, fill: bool) -> torch.Tensor:
+            return like.new_zeros(shape) if fill else like.new_empty(shape)
 
         class Partial(torch.autograd.Function):
             @staticmethod
@@ -104,17 +108,18 @@ def main() -> None:
                 """polar_sample's arguments: the five input tensors, then the image size."""
                 tensors = tensors_and_size[:5]
                 ctx.save_for_backward(*tensors)
-                if real_forward:
+                if forward == "triton":
                     return polar_sample_forward(*tensors_and_size)
-                return tensors[0].new_empty(grad.shape)
+                return allocate(tensors[0], grad.shape, forward == "aten")
 
             @staticmethod
             def backward(ctx: FunctionCtx, grad_out: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
                 features, lidar2img, cells, heights, camera_weights = ctx.saved_tensors
-                if real_backward:
+                if backward == "triton":
                     grads = polar_sample_backward(grad_out, features, lidar2img, cells, heights, camera_weights, IMAGE)
                 else:
-                    grads = (torch.empty_like(features), torch.empty_like(heights), torch.empty_like(camera_weights))
+                    fill = backward == "aten"
+                    grads = tuple(allocate(t, t.shape, fill) for t in (features, heights, camera_weights))
                 return grads[0], None, None, grads[1], grads[2], None
 
         return lambda *tensors, image_size: Partial.apply(*tensors, image_size)
@@ -169,10 +174,11 @@ def main() -> None:
         "ops.polar_sample fwd only (grad on)": lambda: ops.polar_sample(*inputs, image_size=IMAGE),
         "ops.polar_sample fwd+bwd, launches through the JIT": through_the_jit(eager_step),
         "ops.polar_sample fwd+bwd, backward on this thread": backward_on_calling_thread(eager_step),
-        "autograd function fwd+bwd, nothing launched (floor)": autograd_step(partial_function(False, False)),
-        "autograd function fwd+bwd, forward launched only": autograd_step(partial_function(True, False)),
-        "autograd function fwd+bwd, backward launched only": autograd_step(partial_function(False, True)),
-        "autograd function fwd+bwd, both launched": autograd_step(partial_function(True, True)),
+        "autograd function fwd+bwd, nothing launched (floor)": autograd_step(partial_function("none", "none")),
+        "autograd function fwd+bwd, forward launched only": autograd_step(partial_function("triton", "none")),
+        "autograd function fwd+bwd, backward launched only": autograd_step(partial_function("none", "triton")),
+        "autograd function fwd+bwd, both launched": autograd_step(partial_function("triton", "triton")),
+        "autograd function fwd+bwd, aten fills both ways": autograd_step(partial_function("aten", "aten")),
         "ops.polar_sample fwd+bwd, switch interval 1 us": short_switch_interval(autograd_step(ops.polar_sample)),
         "torch.ops fwd+bwd (custom op autograd)": autograd_step(
             lambda *tensors, image_size: torch.ops.polarbev.polar_sample(*tensors, list(image_size))

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 import triton
@@ -51,21 +51,30 @@ def direct_launch_enabled() -> bool:
     return os.environ.get("POLARBEV_DIRECT_LAUNCH", "1") != "0"
 
 
-def _specialization(value: Any, is_constexpr: bool) -> Any:
-    """What of one argument Triton compiles into a kernel.
+def _fingerprint(args: tuple) -> tuple:
+    """What of a call's positional (runtime) arguments Triton compiles into a kernel.
 
-    Constexprs by value; tensors by dtype, device and 16-byte alignment; integers by whether they
-    equal 1, are divisible by 16 and fit in 32 or 64 signed bits; floats by type. Triton
-    specialises on no more than this, so two calls with equal tuples of these run the same
-    compiled kernel.
+    Tensors by dtype and 16-byte alignment; integers by whether they equal 1, are divisible by 16
+    and fit in 32 or 64 signed bits; anything else by type. Triton specialises on no more than
+    this, so two calls with equal fingerprints (and equal constexprs) run the same compiled kernel.
     """
-    if is_constexpr or value is None or isinstance(value, bool):
-        return value
-    if isinstance(value, torch.Tensor):
-        return value.dtype, value.device, value.data_ptr() % 16 == 0
-    if isinstance(value, int):
-        return value == 1, value % 16 == 0, -(2**31) <= value < 2**31, value < 2**63
-    return type(value)
+    return tuple(
+        (arg.dtype, arg.data_ptr() % 16 == 0)
+        if isinstance(arg, torch.Tensor)
+        else (type(arg), arg == 1, arg % 16 == 0, -(2**31) <= arg < 2**31, arg < 2**63)
+        if isinstance(arg, int)
+        else type(arg)
+        for arg in args
+    )
+
+
+class _Kept(NamedTuple):
+    """A compiled kernel the JIT returned, with what its direct launches need."""
+
+    compiled: Any
+    constexprs: dict[str, Any]  # the keyword constexprs of the call that compiled it
+    meta: dict[str, Any]  # those and the chosen config: what the grid function reads
+    tail: tuple  # the constexpr parameters' values, in order (the launcher skips them)
 
 
 def _hook_installed(hook: Any) -> bool:
@@ -93,11 +102,14 @@ class TunedLauncher:
     autograd engine's device thread, where the backward runs).
 
     - The first call with a given ``key`` runs the autotuner.
-    - Later calls with that key go through the JIT once per argument specialisation
-      (:func:`_specialization`) and device, with the config the autotuner chose, and keep the
+    - Later calls with that key go through the JIT once per argument fingerprint
+      (:func:`_fingerprint`) and device, with the config the autotuner chose, and keep the
       compiled kernel the JIT returns.
-    - Calls that match a kept kernel call its launcher (``CompiledKernel.run``) directly.
+    - Calls that match a kept kernel (same key, device, fingerprint and constexprs) call its
+      launcher (``CompiledKernel.run``) directly.
 
+    Calls pass the kernel's runtime arguments positionally, in order, and its constexprs by
+    keyword; the grid function reads the constexprs and the chosen config (``meta["BLOCK_P"]``).
     ``key`` must determine the autotuner's own key (its key arguments and the dtypes of the tensor
     arguments); any config gives the same result, so a coarser key would only cost speed.
 
@@ -110,37 +122,43 @@ class TunedLauncher:
         self.kernel = kernel
         self.direct = hasattr(triton, "knobs") and not interpreting() and direct_launch_enabled()
         self._chosen: dict[tuple, dict[str, Any]] = {}
-        self._compiled: dict[tuple, Any] = {}
-        if self.direct:
-            self._arg_names: list[str] = list(kernel.fn.arg_names)
-            self._constexpr_flags = [param.is_constexpr for param in kernel.fn.params]
+        self._kept: dict[tuple, _Kept] = {}
 
-    def __call__(self, grid: Callable[[dict], tuple[int, ...]], key: tuple, *args: Any, **kwargs: Any) -> None:
+    def __call__(self, grid: Callable[[dict], tuple[int, ...]], key: tuple, *args: Any, **constexprs: Any) -> None:
         chosen = self._chosen.get(key)
         if chosen is None:
-            self.kernel[grid](*args, **kwargs)
-            chosen = self.kernel.best_config.all_kwargs()
-            self._chosen[key] = chosen
+            self.kernel[grid](*args, **constexprs)
+            self._chosen[key] = self.kernel.best_config.all_kwargs()
             return
         if not self.direct or _launch_hooks_set():
-            self.kernel.fn[grid](*args, **kwargs, **chosen)
+            self.kernel.fn[grid](*args, **constexprs, **chosen)
             return
-        named = dict(zip(self._arg_names, args, strict=False))
-        named.update(kwargs)
-        named.update(chosen)
-        values = tuple(named[name] for name in self._arg_names)
         device = driver.active.get_current_device()
-        compiled_key = (key, device, *map(_specialization, values, self._constexpr_flags))
-        compiled = self._compiled.get(compiled_key)
-        if compiled is None:
-            compiled = self.kernel.fn[grid](*args, **kwargs, **chosen)
-            if _exposes_launcher(compiled):
-                self._compiled[compiled_key] = compiled
-            else:
-                self.direct = False  # a Triton whose compiled kernels do not expose their launcher
+        kept_key = (key, device, _fingerprint(args))
+        kept = self._kept.get(kept_key)
+        if kept is None or kept.constexprs != constexprs:
+            compiled = self.kernel.fn[grid](*args, **constexprs, **chosen)
+            self._keep(kept_key, compiled, len(args), constexprs, chosen)
             return
-        grid_x, grid_y, grid_z = (*grid(named), 1, 1)[:3]
+        compiled = kept.compiled
+        grid_x, grid_y, grid_z = (*grid(kept.meta), 1, 1)[:3]
         stream = driver.active.get_current_stream(device)
         compiled.run(
-            grid_x, grid_y, grid_z, stream, compiled.function, compiled.packed_metadata, None, None, None, *values
-        )
+            grid_x, grid_y, grid_z, stream, compiled.function, compiled.packed_metadata, None, None, None,
+            *args, *kept.tail,
+        )  # fmt: skip
+
+    def _keep(self, kept_key: tuple, compiled: Any, num_args: int, constexprs: dict, chosen: dict) -> None:
+        """Keep the kernel the JIT just launched, if a direct launch can reproduce that call."""
+        if not _exposes_launcher(compiled):
+            self.direct = False  # a Triton whose compiled kernels do not expose their launcher
+            return
+        fn = self.kernel.fn
+        meta = {**constexprs, **chosen}
+        runtime, rest = fn.params[:num_args], fn.params[num_args:]
+        if any(param.is_constexpr for param in runtime) or not all(param.is_constexpr for param in rest):
+            return  # not called as the contract says: such calls keep going through the JIT
+        names = fn.arg_names[num_args:]
+        if not all(name in meta for name in names):
+            return
+        self._kept[kept_key] = _Kept(compiled, dict(constexprs), meta, tuple(meta[name] for name in names))

@@ -254,15 +254,10 @@ _launch_forward = TunedLauncher(_forward_kernel)
 _launch_backward = TunedLauncher(_backward_kernel)
 
 
-def _geometry(features: torch.Tensor, image_size: tuple[int, int]) -> dict[str, float]:
-    """Image size and feature stride arguments shared by both kernels."""
+def _geometry(features: torch.Tensor, image_size: tuple[int, int]) -> tuple[float, float, float, float]:
+    """The kernels' ``img_h, img_w`` (input pixels) and ``sx, sy`` (feature pixels per input pixel)."""
     height, width = image_size
-    return {
-        "img_h": float(height),
-        "img_w": float(width),
-        "sx": features.shape[3] / width,
-        "sy": features.shape[2] / height,
-    }
+    return float(height), float(width), features.shape[3] / width, features.shape[2] / height
 
 
 def _dtypes(
@@ -334,7 +329,7 @@ def polar_sample_forward(
     key = (cameras, channels, *_dtypes(features, heights, camera_weights))
     _launch_forward(
         grid, key, features, lidar2img, cells, heights, heights if camera_weights is None else camera_weights, out,
-        points, cameras, feat_h, feat_w, channels, **_geometry(features, image_size),
+        points, cameras, feat_h, feat_w, channels, *_geometry(features, image_size),
         HAS_WEIGHTS=camera_weights is not None, BLOCK_C=triton.next_power_of_2(channels),
     )  # fmt: skip
     return out
@@ -428,7 +423,7 @@ def polar_sample_backward(
             grid, key, grad_out.contiguous(), features, lidar2img, cells, heights,
             heights if camera_weights is None else camera_weights,
             grad_feat, grad_z, grad_z if grad_w is None else grad_w, keys, tap_w,
-            points, cameras, feat_h, feat_w, channels, num_pixels, **_geometry(features, image_size),
+            points, cameras, feat_h, feat_w, channels, num_pixels, *_geometry(features, image_size),
             HAS_WEIGHTS=camera_weights is not None, ATOMIC=not deterministic,
             BLOCK_C=triton.next_power_of_2(channels),
         )  # fmt: skip

@@ -74,12 +74,11 @@ def device_driver(monkeypatch):
     monkeypatch.delenv("POLARBEV_DIRECT_LAUNCH", raising=False)
 
 
-def grid(meta: dict) -> tuple[int]:
-    return (-(-meta["n"] // meta["BLOCK"]),)
+def call(launcher, x: torch.Tensor, out: torch.Tensor, n: int, key: tuple = ("key",), has_x: bool = True) -> None:
+    def grid(meta: dict) -> tuple[int]:
+        return (-(-n // meta["BLOCK"]),)
 
-
-def call(launcher, x: torch.Tensor, out: torch.Tensor, n: int, key: tuple = ("key",)) -> None:
-    launcher(grid, key, x, out, n, scale=0.5, HAS_X=True)
+    launcher(grid, key, x, out, n, 0.5, HAS_X=has_x)
 
 
 def aligned(numel: int) -> torch.Tensor:
@@ -98,7 +97,7 @@ def test_first_call_tunes_the_next_compiles_then_launches_go_direct(device_drive
     call(launcher, x, out, 96)
     assert (kernel.tuned, len(kernel.fn.calls), kernel.fn.launches) == (1, 0, [])
     call(launcher, x, out, 96)
-    assert kernel.tuned == 1 and kernel.fn.calls == [{"scale": 0.5, "HAS_X": True, **CHOSEN}]
+    assert kernel.tuned == 1 and kernel.fn.calls == [{"HAS_X": True, **CHOSEN}]
     assert kernel.fn.launches == []
 
     x2, out2 = aligned(100), aligned(100)
@@ -111,7 +110,15 @@ def test_first_call_tunes_the_next_compiles_then_launches_go_direct(device_drive
 
 @pytest.mark.parametrize(
     "change",
-    ["misaligned tensor", "int not divisible by 16", "int equal to 1", "other dtype", "other key", "other device"],
+    [
+        "misaligned tensor",
+        "int not divisible by 16",
+        "int equal to 1",
+        "other dtype",
+        "other constexpr",
+        "other key",
+        "other device",
+    ],
 )
 def test_a_new_specialisation_goes_through_the_jit_once(device_driver, monkeypatch, change):
     kernel = AutotunerStandIn()
@@ -119,7 +126,7 @@ def test_a_new_specialisation_goes_through_the_jit_once(device_driver, monkeypat
     x, out = aligned(64), aligned(64)
     call(launcher, x, out, 64)
     call(launcher, x, out, 64)
-    n, key = 64, ("key",)
+    n, key, has_x = 64, ("key",), True
     if change == "misaligned tensor":
         x = misaligned(64)
     elif change == "int not divisible by 16":
@@ -128,18 +135,21 @@ def test_a_new_specialisation_goes_through_the_jit_once(device_driver, monkeypat
         n = 1
     elif change == "other dtype":
         x = x.double()
+    elif change == "other constexpr":
+        has_x = False
     elif change == "other key":
         key = ("other",)
     else:
         monkeypatch.setattr(common.driver.active, "get_current_device", lambda: 1)
     tuned = kernel.tuned
-    for _ in range(2):
-        call(launcher, x, out, n, key)
+    calls_before = len(kernel.fn.calls)
+    call(launcher, x, out, n, key, has_x)
+    call(launcher, x, out, n, key, has_x)
     # A new key is tuned by its first call and compiled by its second; anything else is compiled
     # by its first call and launched directly by its second.
     new_key = change == "other key"
     assert kernel.tuned == tuned + new_key
-    assert len(kernel.fn.calls) == 2, change
+    assert len(kernel.fn.calls) == calls_before + 1, change
     assert len(kernel.fn.launches) == (not new_key), change
 
 
@@ -168,3 +178,18 @@ def test_switched_off_hooked_or_without_a_launcher_every_call_goes_through_the_j
     for _ in range(3):
         call(launcher, x, out, 64)
     assert not launcher.direct and len(bare.fn.calls) == 2
+
+
+def test_runtime_arguments_passed_by_keyword_keep_going_through_the_jit(device_driver):
+    """A call that does not pass the runtime arguments positionally cannot be reproduced by a
+    direct launch, so it is never kept."""
+    kernel = AutotunerStandIn()
+    launcher = common.TunedLauncher(kernel)
+    x, out = aligned(64), aligned(64)
+
+    def grid(meta: dict) -> tuple[int]:
+        return (2,)
+
+    for _ in range(4):
+        launcher(grid, ("key",), x, out, 64, scale=0.5, HAS_X=True)
+    assert (kernel.tuned, len(kernel.fn.calls), kernel.fn.launches) == (1, 3, [])
