@@ -51,31 +51,21 @@ def direct_launch_enabled() -> bool:
     return os.environ.get("POLARBEV_DIRECT_LAUNCH", "1") != "0"
 
 
-def _fingerprint_and_values(args: tuple) -> tuple[tuple, tuple]:
-    """What of a call's positional (runtime) arguments Triton compiles into a kernel, and the values
-    a direct launch passes for them.
+def _fingerprint(args: tuple) -> tuple:
+    """What of a call's positional (runtime) arguments Triton compiles into a kernel.
 
-    The fingerprint takes tensors by dtype, device type and 16-byte alignment; integers by whether
-    they equal 1, are divisible by 16 and fit in 32 or 64 signed bits; anything else by type.
-    Triton specialises on no more than this, so two calls with equal fingerprints (and equal
-    constexprs) run the same compiled kernel. The values are the arguments with each tensor
-    replaced by its address: Triton's launcher then skips the driver query by which it checks
-    each tensor's address. Only CUDA tensors reach a direct launch: given a CPU tensor the JIT
-    raises before any kernel is kept for that fingerprint.
+    Tensors by dtype and 16-byte alignment; integers by whether they equal 1, are divisible by 16
+    and fit in 32 or 64 signed bits; anything else by type. Triton specialises on no more than
+    this, so two calls with equal fingerprints (and equal constexprs) run the same compiled kernel.
     """
-    fingerprint, values = [], []
-    for arg in args:
-        if isinstance(arg, torch.Tensor):
-            address = arg.data_ptr()
-            fingerprint.append((arg.dtype, arg.is_cuda, address % 16 == 0))
-            values.append(address)
-        elif isinstance(arg, int):
-            fingerprint.append((type(arg), arg == 1, arg % 16 == 0, -(2**31) <= arg < 2**31, arg < 2**63))
-            values.append(arg)
-        else:
-            fingerprint.append(type(arg))
-            values.append(arg)
-    return tuple(fingerprint), tuple(values)
+    return tuple(
+        (arg.dtype, arg.data_ptr() % 16 == 0)
+        if isinstance(arg, torch.Tensor)
+        else (type(arg), arg == 1, arg % 16 == 0, -(2**31) <= arg < 2**31, arg < 2**63)
+        if isinstance(arg, int)
+        else type(arg)
+        for arg in args
+    )
 
 
 class _Kept(NamedTuple):
@@ -113,10 +103,10 @@ class TunedLauncher:
 
     - The first call with a given ``key`` runs the autotuner.
     - Later calls with that key go through the JIT once per argument fingerprint
-      (:func:`_fingerprint_and_values`) and device, with the config the autotuner chose, and keep the
+      (:func:`_fingerprint`) and device, with the config the autotuner chose, and keep the
       compiled kernel the JIT returns.
     - Calls that match a kept kernel (same key, device, fingerprint and constexprs) call its
-      launcher (``CompiledKernel.run``) directly, with tensors passed by address.
+      launcher (``CompiledKernel.run``) directly.
 
     Calls pass the kernel's runtime arguments positionally, in order, and its constexprs by
     keyword; the grid function reads the constexprs and the chosen config (``meta["BLOCK_P"]``).
@@ -149,8 +139,7 @@ class TunedLauncher:
             self.kernel.fn[grid](*args, **constexprs, **chosen)
             return
         device = driver.active.get_current_device()
-        fingerprint, values = _fingerprint_and_values(args)
-        kept_key = (key, device, fingerprint)
+        kept_key = (key, device, _fingerprint(args))
         kept = self._kept.get(kept_key)
         if kept is None or kept.constexprs != constexprs:
             compiled = self.kernel.fn[grid](*args, **constexprs, **chosen)
@@ -161,7 +150,7 @@ class TunedLauncher:
         stream = driver.active.get_current_stream(device)
         compiled.run(
             grid_x, grid_y, grid_z, stream, compiled.function, compiled.packed_metadata, None, None, None,
-            *values, *kept.tail,
+            *args, *kept.tail,
         )  # fmt: skip
 
     def _keep(self, kept_key: tuple, compiled: Any, num_args: int, constexprs: dict, chosen: dict) -> None:

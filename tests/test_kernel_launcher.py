@@ -105,8 +105,7 @@ def test_first_call_tunes_the_next_compiles_then_launches_go_direct(device_drive
     assert len(kernel.fn.calls) == 1
     (launch,) = kernel.fn.launches
     grid_and_handles = (4, 1, 1, STREAM, "function-handle", "packed-metadata", None, None, None)
-    # every parameter in order, tensors by address
-    assert launch == (*grid_and_handles, x2.data_ptr(), out2.data_ptr(), 112, 0.5, True, 32)
+    assert launch == (*grid_and_handles, x2, out2, 112, 0.5, True, 32)  # every parameter, in order
 
 
 @pytest.mark.parametrize(
