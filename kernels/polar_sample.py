@@ -28,8 +28,7 @@ from .segment_gather import gather_by_key
 _MIN_DEPTH = tl.constexpr(MIN_DEPTH)
 
 # BLOCK_P points x BLOCK_C (= next power of two of C) channels per program; the tuner picks per
-# (B, N, C, dtype): the best block at B = 1, where the grid is small, is not the best at B = 4.
-# Candidates chosen from the sm_90 resource report (bench/compile_report.py): at C = 64
+# (N, C, dtype). Candidates chosen from the sm_90 resource report (bench/compile_report.py): at C = 64
 # they fit the register file without spilling (the backward holds g and four tap tiles at once, so
 # it takes fewer points per warp than the forward). The last two forward candidates (fewer warps per
 # program, so the whole-block test that skips an unseen camera is cheaper) were added with that skip;
@@ -151,16 +150,13 @@ def _mark_no_taps(keys_ptr, tapw_ptr, entry, pmask, num_pixels):
         tl.store(tapw_ptr + entry + tap, tl.zeros(entry.shape, tl.float32), mask=pmask)
 
 
-@triton.autotune(configs=tuning_configs(_FORWARD_CONFIGS), key=["B", "N", "C"])
+@triton.autotune(configs=tuning_configs(_FORWARD_CONFIGS), key=["N", "C"])
 @triton.jit
 def _forward_kernel(
-    feat_ptr, l2i_ptr, cells_ptr, z_ptr, cw_ptr, out_ptr, P, B, N, Hf, Wf, C, img_h, img_w, sx, sy,
+    feat_ptr, l2i_ptr, cells_ptr, z_ptr, cw_ptr, out_ptr, P, N, Hf, Wf, C, img_h, img_w, sx, sy,
     HAS_WEIGHTS: tl.constexpr, BLOCK_P: tl.constexpr, BLOCK_C: tl.constexpr,
 ):  # fmt: skip
-    """out[b, p, :] = sum_n w[b, p, n] * mask * bilinear(features[b, n], fx, fy); grid (cdiv(P, BLOCK_P), B).
-
-    ``B`` is not read: it is an argument so that the autotuner tunes each batch size on its own.
-    """
+    """out[b, p, :] = sum_n w[b, p, n] * mask * bilinear(features[b, n], fx, fy); grid (cdiv(P, BLOCK_P), B)."""
     b = tl.program_id(1)
     offs_p = tl.program_id(0) * BLOCK_P + tl.arange(0, BLOCK_P)
     pmask = offs_p < P
@@ -188,11 +184,11 @@ def _forward_kernel(
     )
 
 
-@triton.autotune(configs=tuning_configs(_BACKWARD_CONFIGS), key=["B", "N", "C", "ATOMIC"], reset_to_zero=["gfeat_ptr"])
+@triton.autotune(configs=tuning_configs(_BACKWARD_CONFIGS), key=["N", "C", "ATOMIC"], reset_to_zero=["gfeat_ptr"])
 @triton.jit
 def _backward_kernel(
     grad_ptr, feat_ptr, l2i_ptr, cells_ptr, z_ptr, cw_ptr, gfeat_ptr, gz_ptr, gcw_ptr, keys_ptr, tapw_ptr,
-    P, B, N, Hf, Wf, C, num_pixels, img_h, img_w, sx, sy,
+    P, N, Hf, Wf, C, num_pixels, img_h, img_w, sx, sy,
     HAS_WEIGHTS: tl.constexpr, ATOMIC: tl.constexpr, BLOCK_P: tl.constexpr, BLOCK_C: tl.constexpr,
 ):  # fmt: skip
     """Gradients of :func:`_forward_kernel` for ``BLOCK_P`` points; grid (cdiv(P, BLOCK_P), B).
@@ -330,10 +326,10 @@ def polar_sample_forward(
     def grid(meta: dict) -> tuple[int, int]:
         return (triton.cdiv(points, meta["BLOCK_P"]), batch)
 
-    key = (batch, cameras, channels, *_dtypes(features, heights, camera_weights))
+    key = (cameras, channels, *_dtypes(features, heights, camera_weights))
     _launch_forward(
         grid, key, features, lidar2img, cells, heights, heights if camera_weights is None else camera_weights, out,
-        points, batch, cameras, feat_h, feat_w, channels, *_geometry(features, image_size),
+        points, cameras, feat_h, feat_w, channels, *_geometry(features, image_size),
         HAS_WEIGHTS=camera_weights is not None, BLOCK_C=triton.next_power_of_2(channels),
     )  # fmt: skip
     return out
@@ -422,12 +418,12 @@ def polar_sample_backward(
         def grid(meta: dict) -> tuple[int, int]:
             return (triton.cdiv(points, meta["BLOCK_P"]), batch)
 
-        key = (batch, cameras, channels, deterministic, grad_out.dtype, *_dtypes(features, heights, camera_weights))
+        key = (cameras, channels, deterministic, grad_out.dtype, *_dtypes(features, heights, camera_weights))
         _launch_backward(
             grid, key, grad_out.contiguous(), features, lidar2img, cells, heights,
             heights if camera_weights is None else camera_weights,
             grad_feat, grad_z, grad_z if grad_w is None else grad_w, keys, tap_w,
-            points, batch, cameras, feat_h, feat_w, channels, num_pixels, *_geometry(features, image_size),
+            points, cameras, feat_h, feat_w, channels, num_pixels, *_geometry(features, image_size),
             HAS_WEIGHTS=camera_weights is not None, ATOMIC=not deterministic,
             BLOCK_C=triton.next_power_of_2(channels),
         )  # fmt: skip
