@@ -29,6 +29,8 @@ from itertools import cycle
 
 import torch
 import triton
+from polarbev.kernels import polar_sample as sample_kernels
+from polarbev.kernels import polar_to_cartesian as resample_kernels
 from triton.testing import do_bench
 
 from polarbev import ops, reference
@@ -234,6 +236,17 @@ def markdown(results: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def tuned_configs() -> dict[str, dict[str, dict]]:
+    """The config the autotuner chose for each kernel and launcher key used in this run."""
+    launchers = {
+        "polar_sample forward": sample_kernels._launch_forward,
+        "polar_sample backward": sample_kernels._launch_backward,
+        "polar_to_cartesian forward": resample_kernels._launch_forward,
+        "polar_to_cartesian backward": resample_kernels._launch_backward,
+    }
+    return {name: {str(key): config for key, config in launcher.chosen.items()} for name, launcher in launchers.items()}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", default="bench_ops.json")
@@ -263,6 +276,7 @@ def main() -> None:
                 row.update(run_variants(resample_step, resample, sets, backward))
                 results["rows"].append(row)
                 print(row, flush=True)
+    results["tuned_configs"] = tuned_configs()
     atomic_write_text(args.json, json.dumps(results, indent=2))
     table = markdown(results)
     atomic_write_text(args.markdown, table)

@@ -124,6 +124,11 @@ class TunedLauncher:
         self._chosen: dict[tuple, dict[str, Any]] = {}
         self._kept: dict[tuple, _Kept] = {}
 
+    @property
+    def chosen(self) -> dict[tuple, dict[str, Any]]:
+        """The autotuner's choice (the config's keyword arguments) for each key tuned so far."""
+        return dict(self._chosen)
+
     def __call__(self, grid: Callable[[dict], tuple[int, ...]], key: tuple, *args: Any, **constexprs: Any) -> None:
         chosen = self._chosen.get(key)
         if chosen is None:

@@ -89,7 +89,7 @@ else:
         grads = [torch.randn(1, 29, channels, generator=generator) for _ in range(2)]
         polar_sample_outputs(ops.polar_sample, cases[0], grads[0])
         for launcher in (sample_kernels._launch_forward, sample_kernels._launch_backward):
-            assert any(key[1] == channels for key in launcher._chosen), launcher.kernel.base_fn.__name__
+            assert any(key[1] == channels for key in launcher.chosen), launcher.kernel.base_fn.__name__
 
         def no_autotuner(*args, **kwargs):
             raise AssertionError("the autotuner ran for a key it had already tuned")
