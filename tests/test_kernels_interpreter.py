@@ -116,6 +116,31 @@ else:
             for grad in (grad_first, grad_second):
                 assert relative_error(grad, expected[f"grad_{name}"]) <= TOLERANCE[torch.float32], f"{name} {seed=}"
 
+    def test_backward_buffers_are_allocated_only_when_a_graph_is_recorded(monkeypatch):
+        """Under no_grad, inputs that require grad must not make the forward allocate (and zero)
+        the backward's buffers; with grad on, the forward allocates them once for its backward."""
+        allocations = []
+        allocate = sample_kernels.gradient_buffers
+
+        def counting(*args):
+            allocations.append(1)
+            return allocate(*args)
+
+        monkeypatch.setattr(sample_kernels, "gradient_buffers", counting)
+        generator, seed = fresh_generator()
+        case = polar_sample_case(1, 3, (4, 6), 10, 23, IMAGE, generator=generator)
+        grad_out = torch.randn(1, 23, 10, generator=generator)
+        features, heights, weights = (t.requires_grad_() for t in (case.features, case.heights, case.camera_weights))
+        with torch.no_grad():
+            out = ops.polar_sample(features, case.lidar2img, case.cells, heights, weights, image_size=case.image_size)
+        assert allocations == [] and out.grad_fn is None
+        expected = polar_sample_outputs(reference.polar_sample, case, grad_out, torch.float64)
+        assert relative_error(out, expected["out"]) <= TOLERANCE[torch.float32], f"seed={seed}"
+        kernel = polar_sample_outputs(ops.polar_sample, case, grad_out)
+        assert allocations == [1]
+        for key, value in kernel.items():
+            assert relative_error(value, expected[key]) <= TOLERANCE[torch.float32], f"{key} seed={seed}"
+
     SAMPLE_CASES = {
         # name: (batch, cameras, (Hf, Wf), C, P, weights, dtype)
         "b2_n6_c60_p53": (2, 6, (5, 7), 60, 53, True, torch.float32),

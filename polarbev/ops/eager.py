@@ -59,6 +59,28 @@ class PolarSample(torch.autograd.Function):
         return grad_f, None, None, grad_z, grad_w, None
 
 
+def polar_sample(
+    features: torch.Tensor,
+    lidar2img: torch.Tensor,
+    cells: torch.Tensor,
+    heights: torch.Tensor,
+    camera_weights: torch.Tensor | None,
+    image_size: tuple[int, int],
+) -> torch.Tensor:
+    """``polar_sample`` on the Triton kernels in eager mode: (B, P, C).
+
+    With grad mode on, :class:`PolarSample`; with it off (``torch.no_grad``, inference mode) no
+    graph is recorded, so only the forward kernel runs. ``ctx.needs_input_grad`` cannot tell: it
+    follows ``requires_grad`` whatever the grad mode, and the function would allocate its
+    backward's buffers for nothing.
+    """
+    if torch.is_grad_enabled():
+        return PolarSample.apply(features, lidar2img, cells, heights, camera_weights, image_size)
+    from polarbev.kernels.polar_sample import polar_sample_forward
+
+    return polar_sample_forward(features, lidar2img, cells, heights, camera_weights, image_size)
+
+
 class PolarToCartesian(torch.autograd.Function):
     """``polar_to_cartesian`` on the Triton kernels: polar (B, C, A, R), sample_indices (X, Y, 2)
     -> (B, C, X, Y)."""
