@@ -68,7 +68,9 @@ def polar_sample(
     :func:`polarbev.reference.polar_sample`."""
     if use_kernels(features):
         if _skips_custom_op(features):
-            return eager.polar_sample(features, lidar2img, cells, heights, camera_weights, tuple(image_size))
+            return eager.PolarSample.apply(
+                features, lidar2img, cells, heights, camera_weights, tuple(image_size), torch.is_grad_enabled()
+            )
         return torch.ops.polarbev.polar_sample(features, lidar2img, cells, heights, camera_weights, list(image_size))
     return reference.polar_sample(features, lidar2img, cells, heights, camera_weights, image_size=image_size)
 

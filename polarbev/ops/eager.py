@@ -30,7 +30,10 @@ class PolarSample(torch.autograd.Function):
         heights: torch.Tensor,
         camera_weights: torch.Tensor | None,
         image_size: tuple[int, int],
+        records_graph: bool,
     ) -> torch.Tensor:
+        """``records_graph``: grad mode was on at the call. ``ctx.needs_input_grad`` cannot tell:
+        it follows ``requires_grad`` whatever the grad mode."""
         from polarbev.kernels.polar_sample import gradient_buffers, polar_sample_forward, prepare_inputs
 
         prepared = prepare_inputs(features, lidar2img, cells, heights, camera_weights)
@@ -39,8 +42,9 @@ class PolarSample(torch.autograd.Function):
         # The backward runs on the autograd engine's device thread, where allocating is several
         # times slower than here: the atomic backward's outputs are allocated now (a features-sized
         # float32 buffer held until the backward), and taken by the first backward that runs.
-        needs_buffers = any(ctx.needs_input_grad) and not deterministic()
-        ctx.buffers = gradient_buffers(prepared[0], prepared[3], prepared[4]) if needs_buffers else None
+        needs_buffers = records_graph and any(ctx.needs_input_grad) and not deterministic()
+        features, _, _, heights, camera_weights = prepared
+        ctx.buffers = gradient_buffers(features, heights, camera_weights) if needs_buffers else None
         return polar_sample_forward(*prepared, image_size, prepared=True)
 
     @staticmethod
@@ -56,29 +60,7 @@ class PolarSample(torch.autograd.Function):
             grad_out, *ctx.saved_tensors, ctx.image_size, deterministic=deterministic(), prepared=True,
             float32_grad_features=True, buffers=buffers,
         )  # fmt: skip
-        return grad_f, None, None, grad_z, grad_w, None
-
-
-def polar_sample(
-    features: torch.Tensor,
-    lidar2img: torch.Tensor,
-    cells: torch.Tensor,
-    heights: torch.Tensor,
-    camera_weights: torch.Tensor | None,
-    image_size: tuple[int, int],
-) -> torch.Tensor:
-    """``polar_sample`` on the Triton kernels in eager mode: (B, P, C).
-
-    With grad mode on, :class:`PolarSample`; with it off (``torch.no_grad``, inference mode) no
-    graph is recorded, so only the forward kernel runs. ``ctx.needs_input_grad`` cannot tell: it
-    follows ``requires_grad`` whatever the grad mode, and the function would allocate its
-    backward's buffers for nothing.
-    """
-    if torch.is_grad_enabled():
-        return PolarSample.apply(features, lidar2img, cells, heights, camera_weights, image_size)
-    from polarbev.kernels.polar_sample import polar_sample_forward
-
-    return polar_sample_forward(features, lidar2img, cells, heights, camera_weights, image_size)
+        return grad_f, None, None, grad_z, grad_w, None, None
 
 
 class PolarToCartesian(torch.autograd.Function):
