@@ -1,12 +1,13 @@
 """GPU benchmark of the fused ops against the pure-torch reference, in one run.
 
-Times (median of CUDA-event timings, ``triton.testing.do_bench``) forward and forward+backward of
+Times (medians of CUDA-event timings) forward and forward+backward of
 ``polar_sample`` and ``polar_to_cartesian`` for the reference, the Triton kernels with atomic
 backward, and the kernels in deterministic mode; fp32 and bf16; B = 1 and 4; at the model's
 default shape (6 cameras, 28 x 60 x 64 features, 400 x 100 polar cells, 224 x 480 input; the
 200 x 200 Cartesian grid). Inputs rotate among several sets so that the timings do not run
-from L2. Each case is timed eagerly (what a Python loop sees, host launch work included) and as
-replays of a CUDA graph of the same steps (device time only); forward+backward also eagerly with
+from L2. Each case is timed eagerly (the latency of one step started on an idle GPU: what a Python
+loop sees, host launch work included) and as replays of a CUDA graph of the same steps (device
+time only, ``triton.testing.do_bench``); forward+backward also eagerly with
 the autograd engine running the backward on the calling thread rather than on its CUDA device
 thread (where the Python of an autograd function's backward runs slower). The ideal forward time is the
 bytes of its inputs read once plus its output written once, at the device-to-device copy
@@ -22,6 +23,7 @@ import datetime
 import json
 import math
 import platform
+import statistics
 import subprocess
 import sys
 from collections.abc import Callable
@@ -113,10 +115,29 @@ def resample_step(function: Callable, inputs: tuple, backward: bool) -> Callable
     return step
 
 
-def eager_ms(steps: list[Callable[[], None]]) -> float:
-    """Median time of one step, cycling through the input sets (includes the host's launch work)."""
+def eager_latencies_ms(steps: list[Callable[[], None]], budget_s: float = 0.15) -> list[float]:
+    """Latencies of single steps (at least 20, for about ``budget_s``), cycling through the input
+    sets, each from a CUDA event recorded on an
+    idle GPU with a flushed L2 to one recorded after the step's last kernel, so the host's launch
+    work is all inside. (``do_bench`` starts each step while the GPU still flushes L2, which hides
+    up to that flush's duration of a host-bound step's launch work.)"""
     rotation = cycle(steps)
-    return median_ms(lambda: next(rotation)())
+    for _ in range(2 * len(steps)):
+        next(rotation)()
+    flush = torch.empty(2**26, dtype=torch.int32, device="cuda")
+    times: list[float] = []
+    elapsed = 0.0
+    while len(times) < 20 or (elapsed < budget_s * 1e3 and len(times) < 1000):
+        flush.zero_()
+        start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+        torch.cuda.synchronize()
+        start.record()
+        next(rotation)()
+        end.record()
+        end.synchronize()
+        times.append(start.elapsed_time(end))
+        elapsed += times[-1]
+    return times
 
 
 def backward_on_calling_thread(step: Callable[[], None]) -> Callable[[], None]:
@@ -173,9 +194,11 @@ def run_variants(make_step: Callable, function: dict, sets: list, backward: bool
     for name, implementation, deterministic in variants:
         ops.set_deterministic(deterministic)
         steps = [make_step(implementation, inputs, backward) for inputs in sets]
-        times[f"{name}_ms"] = eager_ms(steps)
+        eager = eager_latencies_ms(steps)
+        times[f"{name}_ms"], times[f"{name}_mean_ms"] = statistics.median(eager), statistics.fmean(eager)
         if backward and not deterministic:
-            times[f"{name}_calling_thread_ms"] = eager_ms([backward_on_calling_thread(step) for step in steps])
+            calling_thread = [backward_on_calling_thread(step) for step in steps]
+            times[f"{name}_calling_thread_ms"] = statistics.median(eager_latencies_ms(calling_thread))
         times[f"{name}_graph_ms"] = graph_ms(steps)
     ops.set_deterministic(False)
     return times
@@ -216,8 +239,8 @@ def markdown(results: dict) -> str:
         "",
         "| op | dtype | B | pass | reference ms | triton ms | speed-up | reference graph ms | triton graph ms "
         "| graph speed-up | deterministic ms (graph) | ideal ms | graph x ideal "
-        "| calling-thread backward: reference / triton ms | speed-up |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| calling-thread backward: reference / triton ms | speed-up | eager mean: reference / triton ms | speed-up |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for row in results["rows"]:
         deterministic = row.get("triton_deterministic_ms")
@@ -232,6 +255,9 @@ def markdown(results: dict) -> str:
         calling_reference, calling_triton = row.get("reference_calling_thread_ms"), row.get("triton_calling_thread_ms")
         calling_cell = "" if calling_triton is None else f"{calling_reference:.3f} / {calling_triton:.3f}"
         cells += [calling_cell, _ratio(calling_reference, calling_triton)]
+        mean_reference, mean_triton = row.get("reference_mean_ms"), row.get("triton_mean_ms")
+        mean_cell = "" if mean_triton is None else f"{mean_reference:.3f} / {mean_triton:.3f}"
+        cells += [mean_cell, _ratio(mean_reference, mean_triton)]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
