@@ -6,7 +6,7 @@ back to back, then one synchronisation; the GPU work of each call is far shorter
 its launch work, so this is what the host spends) and the device time (CUDA events).
 Then a ``cProfile`` of the backward launcher and a ``torch.profiler`` table of whole steps.
 
-    python bench/profile_host.py [--batch 1] [--dtype float32]
+    python bench/profile_host.py [--batch 1] [--dtype float32] [--only TEXT ...]
 """
 
 from __future__ import annotations
@@ -67,6 +67,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batch", type=int, default=1)
     parser.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"))
+    parser.add_argument(
+        "--only", action="append", default=[], metavar="TEXT",
+        help="time only the pieces whose name contains TEXT (repeatable); skips the profiles",
+    )  # fmt: skip
     args = parser.parse_args()
     dtype = getattr(torch, args.dtype)
     cells = polar_cell_centres(400, 100, 50 * math.sqrt(2)).cuda()
@@ -197,8 +201,12 @@ def main() -> None:
     }
     print(f"{'piece':52s} {'host us':>10s} {'device us':>10s}")
     for name, step in pieces.items():
+        if args.only and not any(text in name for text in args.only):
+            continue
         host, device = host_and_device_us(step)
         print(f"{name:52s} {host:10.1f} {device:10.1f}", flush=True)
+    if args.only:
+        return
 
     for kernel in (sample_kernels._forward_kernel, sample_kernels._backward_kernel):
         print(f"autotuner's choice for {kernel.base_fn.__name__}: {kernel.best_config}")
