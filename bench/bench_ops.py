@@ -116,11 +116,11 @@ def resample_step(function: Callable, inputs: tuple, backward: bool) -> Callable
 
 
 def eager_latencies_ms(steps: list[Callable[[], None]], budget_s: float = 0.15) -> list[float]:
-    """Latencies of single steps (at least 20, for about ``budget_s``), cycling through the input
-    sets, each from a CUDA event recorded on an
-    idle GPU with a flushed L2 to one recorded after the step's last kernel, so the host's launch
-    work is all inside. (``do_bench`` starts each step while the GPU still flushes L2, which hides
-    up to that flush's duration of a host-bound step's launch work.)"""
+    """Latencies in ms of single steps (at least 20, for about ``budget_s`` seconds of steps),
+    cycling through the input sets. Each runs from a CUDA event recorded on an idle GPU with a
+    flushed L2 to one recorded after the step's last kernel, so the host's launch work is all
+    inside. (``do_bench`` starts each step while the GPU still flushes L2, which hides up to that
+    flush's duration of a host-bound step's launch work.)"""
     rotation = cycle(steps)
     for _ in range(2 * len(steps)):
         next(rotation)()
