@@ -9,7 +9,7 @@ from L2. Each case is timed eagerly (the latency of one step started on an idle 
 loop sees, host launch work included) and as replays of a CUDA graph of the same steps (device
 time only, ``triton.testing.do_bench``); forward+backward also eagerly with
 the autograd engine running the backward on the calling thread rather than on its CUDA device
-thread (where the Python of an autograd function's backward runs slower). The ideal forward time is the
+thread (which saves the hand-off between the two threads). The ideal forward time is the
 bytes of its inputs read once plus its output written once, at the device-to-device copy
 bandwidth measured in the same run.
 
@@ -228,6 +228,13 @@ def _ratio(numerator: float | None, denominator: float | None) -> str:
     return "" if numerator is None or denominator is None else f"{numerator / denominator:.1f}x"
 
 
+def _pair_cells(row: dict, suffix: str) -> list[str]:
+    """The "reference / triton ms" cell of a timing both were measured with, and the speed-up."""
+    reference_ms, triton_ms = row.get(f"reference_{suffix}"), row.get(f"triton_{suffix}")
+    pair = "" if reference_ms is None or triton_ms is None else f"{reference_ms:.3f} / {triton_ms:.3f}"
+    return [pair, _ratio(reference_ms, triton_ms)]
+
+
 def markdown(results: dict) -> str:
     """The results as a markdown table: eager times (host launch work included) and CUDA-graph
     replays (device time only), speed-ups over the reference, deterministic mode, the ideal."""
@@ -252,12 +259,7 @@ def markdown(results: dict) -> str:
         cells += [_ms(row["reference_ms"]), _ms(row["triton_ms"]), _ratio(row["reference_ms"], row["triton_ms"])]
         cells += [_ms(row.get("reference_graph_ms")), _ms(graph), _ratio(row.get("reference_graph_ms"), graph)]
         cells += [deterministic_cell, "" if ideal is None else f"{ideal:.4f}", _ratio(graph, ideal)]
-        calling_reference, calling_triton = row.get("reference_calling_thread_ms"), row.get("triton_calling_thread_ms")
-        calling_cell = "" if calling_triton is None else f"{calling_reference:.3f} / {calling_triton:.3f}"
-        cells += [calling_cell, _ratio(calling_reference, calling_triton)]
-        mean_reference, mean_triton = row.get("reference_mean_ms"), row.get("triton_mean_ms")
-        mean_cell = "" if mean_triton is None else f"{mean_reference:.3f} / {mean_triton:.3f}"
-        cells += [mean_cell, _ratio(mean_reference, mean_triton)]
+        cells += _pair_cells(row, "calling_thread_ms") + _pair_cells(row, "mean_ms")
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 

@@ -183,7 +183,7 @@ def main() -> None:
         "autograd function fwd+bwd, backward launched only": autograd_step(partial_function("none", "triton")),
         "autograd function fwd+bwd, both launched": autograd_step(partial_function("triton", "triton")),
         "autograd function fwd+bwd, aten fills both ways": autograd_step(partial_function("aten", "aten")),
-        "ops.polar_sample fwd+bwd, switch interval 1 us": short_switch_interval(autograd_step(ops.polar_sample)),
+        "ops.polar_sample fwd+bwd, switch interval 1 us": short_switch_interval(eager_step),
         "torch.ops fwd+bwd (custom op autograd)": autograd_step(
             lambda *tensors, image_size: torch.ops.polarbev.polar_sample(*tensors, list(image_size))
         ),
