@@ -13,13 +13,18 @@ thread (which saves the hand-off between the two threads). The ideal forward tim
 bytes of its inputs read once plus its output written once, at the device-to-device copy
 bandwidth measured in the same run.
 
-    python bench/bench_ops.py --json bench.json --markdown RESULTS.md
+    python bench/bench_ops.py --json bench.json --markdown RESULTS.md [--graph-only]
+
+``--graph-only`` times the CUDA-graph replays alone (device time; a minute). The script uses
+only ``polarbev``'s public ops and test helpers, so it also measures an older checkout put on
+``PYTHONPATH`` (how ``bench/device_run.sh`` compares a change with its parent commit).
 """
 
 from __future__ import annotations
 
 import argparse
 import datetime
+import importlib
 import json
 import math
 import platform
@@ -28,13 +33,14 @@ import subprocess
 import sys
 from collections.abc import Callable
 from itertools import cycle
+from pathlib import Path
 
 import torch
 import triton
-from polarbev.kernels import polar_sample as sample_kernels
-from polarbev.kernels import polar_to_cartesian as resample_kernels
+from triton.runtime.autotuner import Autotuner
 from triton.testing import do_bench
 
+import polarbev
 from polarbev import ops, reference
 from polarbev.atomic import atomic_write_text
 from polarbev.config import BEVGridConfig
@@ -184,9 +190,12 @@ def resample_inputs(batch: int, dtype: torch.dtype) -> list[tuple]:
     return sets
 
 
-def run_variants(make_step: Callable, function: dict, sets: list, backward: bool) -> dict[str, float | None]:
+def run_variants(
+    make_step: Callable, function: dict, sets: list, backward: bool, graph_only: bool
+) -> dict[str, float | None]:
     """Eager and graph-replayed times of the reference, the kernels (atomic backward) and, with a
-    backward, deterministic mode, and both eager with the backward on the calling thread."""
+    backward, deterministic mode, and both eager with the backward on the calling thread
+    (``graph_only``: the graph replays alone)."""
     times: dict[str, float | None] = {}
     variants = [("reference", function["reference"], False), ("triton", function["triton"], False)]
     if backward:
@@ -194,12 +203,14 @@ def run_variants(make_step: Callable, function: dict, sets: list, backward: bool
     for name, implementation, deterministic in variants:
         ops.set_deterministic(deterministic)
         steps = [make_step(implementation, inputs, backward) for inputs in sets]
+        times[f"{name}_graph_ms"] = graph_ms(steps)
+        if graph_only:
+            continue
         eager = eager_latencies_ms(steps)
         times[f"{name}_ms"], times[f"{name}_mean_ms"] = statistics.median(eager), statistics.fmean(eager)
         if backward and not deterministic:
             calling_thread = [backward_on_calling_thread(step) for step in steps]
             times[f"{name}_calling_thread_ms"] = statistics.median(eager_latencies_ms(calling_thread))
-        times[f"{name}_graph_ms"] = graph_ms(steps)
     ops.set_deterministic(False)
     return times
 
@@ -217,6 +228,7 @@ def environment() -> dict[str, str]:
         "python": platform.python_version(),
         "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
         "command": " ".join([sys.executable.rsplit("/", 1)[-1], *sys.argv]),
+        "polarbev": str(Path(polarbev.__file__).resolve().parents[1]),
     }
 
 
@@ -250,13 +262,14 @@ def markdown(results: dict) -> str:
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for row in results["rows"]:
-        deterministic = row.get("triton_deterministic_ms")
-        deterministic_cell = ""
-        if deterministic is not None:
-            deterministic_cell = f"{deterministic:.3f} ({_ms(row.get('triton_deterministic_graph_ms'))})"
+        deterministic = [row.get("triton_deterministic_ms"), row.get("triton_deterministic_graph_ms")]
+        deterministic_cell = (
+            "" if deterministic == [None, None] else f"{_ms(deterministic[0])} ({_ms(deterministic[1])})"
+        )
         ideal, graph = row.get("ideal_ms"), row.get("triton_graph_ms")
         cells = [row["op"], row["dtype"], str(row["batch"]), row["pass"]]
-        cells += [_ms(row["reference_ms"]), _ms(row["triton_ms"]), _ratio(row["reference_ms"], row["triton_ms"])]
+        cells += [_ms(row.get("reference_ms")), _ms(row.get("triton_ms"))]
+        cells += [_ratio(row.get("reference_ms"), row.get("triton_ms"))]
         cells += [_ms(row.get("reference_graph_ms")), _ms(graph), _ratio(row.get("reference_graph_ms"), graph)]
         cells += [deterministic_cell, "" if ideal is None else f"{ideal:.4f}", _ratio(graph, ideal)]
         cells += _pair_cells(row, "calling_thread_ms") + _pair_cells(row, "mean_ms")
@@ -265,20 +278,20 @@ def markdown(results: dict) -> str:
 
 
 def tuned_configs() -> dict[str, dict[str, dict]]:
-    """The config the autotuner chose for each kernel and launcher key used in this run."""
-    launchers = {
-        "polar_sample forward": sample_kernels._launch_forward,
-        "polar_sample backward": sample_kernels._launch_backward,
-        "polar_to_cartesian forward": resample_kernels._launch_forward,
-        "polar_to_cartesian backward": resample_kernels._launch_backward,
-    }
-    return {name: {str(key): config for key, config in launcher.chosen.items()} for name, launcher in launchers.items()}
+    """The config the autotuner chose for each autotuned kernel and key used in this run."""
+    chosen = {}
+    for module_name in ("polarbev.kernels.polar_sample", "polarbev.kernels.polar_to_cartesian"):
+        for name, kernel in vars(importlib.import_module(module_name)).items():
+            if isinstance(kernel, Autotuner):
+                chosen[name] = {str(key): config.all_kwargs() for key, config in kernel.cache.items()}
+    return chosen
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", default="bench_ops.json")
     parser.add_argument("--markdown", default="bench_ops.md")
+    parser.add_argument("--graph-only", action="store_true", help="time the CUDA-graph replays alone")
     args = parser.parse_args()
     assert torch.cuda.is_available(), "the benchmark needs a CUDA device"
     bandwidth = copy_bandwidth()
@@ -291,7 +304,7 @@ def main() -> None:
             for backward in (False, True):
                 row = {"op": "polar_sample", "dtype": str(dtype).split(".")[-1], "batch": batch}
                 row["pass"] = "fwd+bwd" if backward else "fwd"
-                row.update(run_variants(sample_step, sample, sets, backward))
+                row.update(run_variants(sample_step, sample, sets, backward, args.graph_only))
                 if not backward:
                     row["ideal_ms"] = forward_bytes(sets[0]) / bandwidth * 1e3
                 results["rows"].append(row)
@@ -301,7 +314,7 @@ def main() -> None:
             for backward in (False, True):
                 row = {"op": "polar_to_cartesian", "dtype": str(dtype).split(".")[-1], "batch": batch}
                 row["pass"] = "fwd+bwd" if backward else "fwd"
-                row.update(run_variants(resample_step, resample, sets, backward))
+                row.update(run_variants(resample_step, resample, sets, backward, args.graph_only))
                 results["rows"].append(row)
                 print(row, flush=True)
     results["tuned_configs"] = tuned_configs()

@@ -20,56 +20,65 @@ import triton.backends.nvidia
 from polarbev.kernels import polar_sample, polar_to_cartesian, segment_gather
 from triton.backends.compiler import GPUTarget
 from triton.compiler import ASTSource
-from triton.runtime.autotuner import Autotuner
+from triton.runtime.jit import JITFunction
 
 SAMPLE_SIGNATURE = {
     "feat_ptr": "*{t}", "l2i_ptr": "*fp32", "cells_ptr": "*fp32", "z_ptr": "*fp32", "cw_ptr": "*fp32",
-    "P": "i32", "N": "i32", "Hf": "i32", "Wf": "i32", "C": "i32",
+    "out_ptr": "*{t}", "grad_ptr": "*{t}", "gfeat_ptr": "*fp32", "gz_ptr": "*fp32", "gcw_ptr": "*fp32",
+    "keys_ptr": "*i32", "tapw_ptr": "*fp32",
+    "P": "i32", "N": "i32", "Hf": "i32", "Wf": "i32", "C": "i32", "num_pixels": "i32",
     "img_h": "fp32", "img_w": "fp32", "sx": "fp32", "sy": "fp32",
 }  # fmt: skip
-RESAMPLE_SIGNATURE = {"M": "i32", "S": "i32", "A": "i32", "R": "i32", "AR": "i32", "r_top": "fp32"}
+RESAMPLE_SIGNATURE = {
+    "polar_ptr": "*{t}", "idx_ptr": "*fp32", "out_ptr": "*{t}", "grad_ptr": "*{t}", "grad_polar_ptr": "*fp32",
+    "M": "i32", "S": "i32", "A": "i32", "R": "i32", "AR": "i32", "r_top": "fp32",
+}  # fmt: skip
+GATHER_SIGNATURE = {
+    "out_ptr": "*fp32",
+    "g_ptr": "*{t}",
+    "rows_ptr": "*i32",
+    "w_ptr": "*fp32",
+    "offsets_ptr": "*i32",
+    "C": "i32",
+}
 
 
-def kernels(dtype: str) -> list[tuple[str, object, dict, dict]]:
-    """(name, jit function, signature, constexprs) of every kernel at C = 64 with camera weights."""
-    sample = {k: v.format(t=dtype) for k, v in SAMPLE_SIGNATURE.items()}
-    forward = {
-        **sample,
-        "out_ptr": f"*{dtype}",
-        "HAS_WEIGHTS": "constexpr",
-        "BLOCK_P": "constexpr",
-        "BLOCK_C": "constexpr",
-    }
-    backward = {
-        "grad_ptr": f"*{dtype}", **sample, "gfeat_ptr": "*fp32", "gz_ptr": "*fp32", "gcw_ptr": "*fp32",
-        "keys_ptr": "*i32", "tapw_ptr": "*fp32", "num_pixels": "i32",
-        "HAS_WEIGHTS": "constexpr", "ATOMIC": "constexpr", "BLOCK_P": "constexpr", "BLOCK_C": "constexpr",
-    }  # fmt: skip
-    backward = {name: backward[name] for name in polar_sample._backward_kernel.fn.arg_names}
-    forward = {name: forward[name] for name in polar_sample._forward_kernel.fn.arg_names}
+def jit_function(kernel: object) -> JITFunction:
+    """The ``triton.jit`` function under a kernel's ``autotune`` / ``heuristics`` wrappers."""
+    while not isinstance(kernel, JITFunction):
+        kernel = kernel.fn
+    return kernel
+
+
+def signature(kernel: object, types: dict[str, str], dtype: str) -> dict[str, str]:
+    """The kernel's argument types in order: pointers and scalars from ``types``, the rest constexpr."""
+    return {name: types.get(name, "constexpr").format(t=dtype) for name in jit_function(kernel).arg_names}
+
+
+def kernels(dtype: str) -> list[tuple[str, object, dict, dict, int]]:
+    """(name, kernel, signature, constexprs, warps) of every kernel and candidate at C = 64 with camera weights."""
     found = []
-    for config in polar_sample._FORWARD_CONFIGS:
-        block = {"BLOCK_P": config.kwargs["BLOCK_P"], "BLOCK_C": 64, "HAS_WEIGHTS": True}
-        tag = f"BLOCK_P={block['BLOCK_P']} warps={config.num_warps}"
-        found.append((f"polar_sample fwd {tag}", polar_sample._forward_kernel, forward, block, config.num_warps))
-    for config in polar_sample._BACKWARD_CONFIGS:
-        block = {"BLOCK_P": config.kwargs["BLOCK_P"], "BLOCK_C": 64, "HAS_WEIGHTS": True}
-        tag = f"BLOCK_P={block['BLOCK_P']} warps={config.num_warps}"
-        for atomic in (True, False):
-            name = f"polar_sample bwd {'atomic' if atomic else 'taps'} {tag}"
-            found.append((name, polar_sample._backward_kernel, backward, {**block, "ATOMIC": atomic}, config.num_warps))
-    resample_fwd = {"polar_ptr": f"*{dtype}", "idx_ptr": "*fp32", "out_ptr": f"*{dtype}", **RESAMPLE_SIGNATURE}
-    resample_bwd = {"grad_ptr": f"*{dtype}", "idx_ptr": "*fp32", "grad_polar_ptr": "*fp32", **RESAMPLE_SIGNATURE}
+    sample = {"BLOCK_C": 64, "HAS_WEIGHTS": True, "MIN_DEPTH": 1e-5}
+    sample_kernels = [("fwd", polar_sample._polar_sample_fwd_kernel, polar_sample._FORWARD_CONFIGS)]
+    sample_kernels += [
+        ("bwd atomic", polar_sample._polar_sample_bwd_kernel, polar_sample._BACKWARD_CONFIGS),
+        ("bwd taps", polar_sample._polar_sample_bwd_taps_kernel, polar_sample._BACKWARD_CONFIGS),
+    ]
+    for name, kernel, configs in sample_kernels:
+        for config in configs:
+            tag = f"BLOCK_P={config.kwargs['BLOCK_P']} warps={config.num_warps}"
+            constexprs = {**sample, **config.kwargs}
+            found.append((f"polar_sample {name} {tag}", kernel, signature(kernel, SAMPLE_SIGNATURE, dtype),
+                          constexprs, config.num_warps))  # fmt: skip
     for config in polar_to_cartesian._CONFIGS:
-        block = dict(config.kwargs)
-        tag = f"BLOCK_M={block['BLOCK_M']} BLOCK_S={block['BLOCK_S']} warps={config.num_warps}"
-        for name, fn, sig in (("fwd", polar_to_cartesian._forward_kernel, resample_fwd),
-                              ("bwd atomic", polar_to_cartesian._backward_kernel, resample_bwd)):  # fmt: skip
-            sig = {**sig, "BLOCK_M": "constexpr", "BLOCK_S": "constexpr"}
-            found.append((f"polar_to_cartesian {name} {tag}", fn, sig, block, config.num_warps))
-    gather = {"out_ptr": "*fp32", "g_ptr": f"*{dtype}", "rows_ptr": "*i32", "w_ptr": "*fp32", "offsets_ptr": "*i32",
-              "C": "i32", "BLOCK_E": "constexpr", "BLOCK_C": "constexpr"}  # fmt: skip
-    found.append(("segment_gather", segment_gather._gather_kernel, gather, {"BLOCK_E": 16, "BLOCK_C": 64}, 4))
+        tag = f"BLOCK_M={config.kwargs['BLOCK_M']} BLOCK_S={config.kwargs['BLOCK_S']} warps={config.num_warps}"
+        for name, kernel in (("fwd", polar_to_cartesian._polar_to_cartesian_fwd_kernel),
+                             ("bwd atomic", polar_to_cartesian._polar_to_cartesian_bwd_kernel)):  # fmt: skip
+            found.append((f"polar_to_cartesian {name} {tag}", kernel, signature(kernel, RESAMPLE_SIGNATURE, dtype),
+                          dict(config.kwargs), config.num_warps))  # fmt: skip
+    gather = segment_gather._segment_gather_kernel
+    found.append(("segment_gather", gather, signature(gather, GATHER_SIGNATURE, dtype),
+                  {"BLOCK_E": 16, "BLOCK_C": 64}, 4))  # fmt: skip
     return found
 
 
@@ -102,7 +111,7 @@ def report(arch: int) -> list[dict]:
     rows = []
     for dtype in ("fp32", "bf16"):
         for name, kernel, signature, constexprs, warps in kernels(dtype):
-            fn = kernel.fn if isinstance(kernel, Autotuner) else kernel
+            fn = jit_function(kernel)
             source = ASTSource(fn, signature, constexprs, attrs=specialisation(fn, signature))
             compiled = triton.compile(source, target=target, options={"num_warps": warps})
             ptx = compiled.asm["ptx"]

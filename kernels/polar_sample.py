@@ -8,24 +8,23 @@ everything per point in registers: no (B, N, P, C) intermediate exists in either
 - Forward: one writer per output row, no atomics.
 - Backward: the gradients of the heights (through the perspective division) and of the camera
   weights are reduced in registers and written once. The feature gradient is scattered with
-  float32 atomics, or, in deterministic mode, the kernel writes each tap's (pixel, weight) pair
-  and :mod:`polarbev.kernels.segment_gather` sums them in a fixed order.
+  float32 atomics (``_polar_sample_bwd_kernel``), or, in deterministic mode, each tap's
+  (pixel, weight) pair is written (``_polar_sample_bwd_taps_kernel``) and
+  :mod:`polarbev.kernels.segment_gather` sums them in a fixed order.
+
+Kernels launch through ``triton.autotune`` (tuned per cameras, channels and dtypes);
+``camera_weights=None`` reaches them as a ``None`` pointer, which ``triton.heuristics`` turns
+into the constexpr ``HAS_WEIGHTS``.
 """
 
 from __future__ import annotations
-
-from typing import NamedTuple
 
 import torch
 import triton
 import triton.language as tl
 
-from polarbev.reference.polar_sample import MIN_DEPTH
-
-from ._common import TunedLauncher, check_inputs, new_output, tuning_configs
+from ._common import new_output, tuning_configs
 from .segment_gather import gather_by_key
-
-_MIN_DEPTH = tl.constexpr(MIN_DEPTH)
 
 # BLOCK_P points x BLOCK_C (= next power of two of C) channels per program; the tuner picks per
 # (N, C, dtype). Candidates chosen from the sm_90 resource report (bench/compile_report.py): at C = 64
@@ -50,8 +49,9 @@ _BACKWARD_CONFIGS = [
 
 
 @triton.jit
-def _project(m_ptr, x, y, z, img_h, img_w, sx, sy):
-    """Project points (x, y, z) [BLOCK_P] through one camera's 4x4 ``lidar2img`` at ``m_ptr``.
+def _project(m_ptr, x, y, z, img_h, img_w, sx, sy, MIN_DEPTH: tl.constexpr):
+    """Project points (x, y, z) [BLOCK_P] through one camera's 4x4 ``lidar2img`` at ``m_ptr``; points
+    at depth <= ``MIN_DEPTH`` (metres) are invisible.
 
     Returns the visibility mask, the feature coordinates (fx, fy) (-2 where invisible) and their
     derivatives d fx / d z, d fy / d z (pixels of the feature map per metre).
@@ -63,7 +63,7 @@ def _project(m_ptr, x, y, z, img_h, img_w, sx, sy):
     m22 = tl.load(m_ptr + 10).to(tl.float32)
     d = tl.load(m_ptr + 8).to(tl.float32) * x + tl.load(m_ptr + 9).to(tl.float32) * y
     d += m22 * z + tl.load(m_ptr + 11).to(tl.float32)
-    front = d > _MIN_DEPTH
+    front = d > MIN_DEPTH
     safe_d = tl.where(front, d, 1.0)
     u = ud / safe_d
     v = vd / safe_d
@@ -150,11 +150,16 @@ def _mark_no_taps(keys_ptr, tapw_ptr, entry, pmask, num_pixels):
         tl.store(tapw_ptr + entry + tap, tl.zeros(entry.shape, tl.float32), mask=pmask)
 
 
+_WEIGHTS = triton.heuristics({"HAS_WEIGHTS": lambda args: args["cw_ptr"] is not None})
+"""``HAS_WEIGHTS``: whether camera weights were given (``cw_ptr`` is None without them)."""
+
+
 @triton.autotune(configs=tuning_configs(_FORWARD_CONFIGS), key=["N", "C"])
+@_WEIGHTS
 @triton.jit
-def _forward_kernel(
+def _polar_sample_fwd_kernel(
     feat_ptr, l2i_ptr, cells_ptr, z_ptr, cw_ptr, out_ptr, P, N, Hf, Wf, C, img_h, img_w, sx, sy,
-    HAS_WEIGHTS: tl.constexpr, BLOCK_P: tl.constexpr, BLOCK_C: tl.constexpr,
+    MIN_DEPTH: tl.constexpr, HAS_WEIGHTS: tl.constexpr, BLOCK_P: tl.constexpr, BLOCK_C: tl.constexpr,
 ):  # fmt: skip
     """out[b, p, :] = sum_n w[b, p, n] * mask * bilinear(features[b, n], fx, fy); grid (cdiv(P, BLOCK_P), B)."""
     b = tl.program_id(1)
@@ -166,7 +171,7 @@ def _forward_kernel(
     acc = tl.zeros((BLOCK_P, BLOCK_C), dtype=tl.float32)
     for n in range(N):
         cam = b * N + n
-        visible, fx, fy, _, _ = _project(l2i_ptr + cam * 16, x, y, z, img_h, img_w, sx, sy)
+        visible, fx, fy, _, _ = _project(l2i_ptr + cam * 16, x, y, z, img_h, img_w, sx, sy, MIN_DEPTH)
         visible = visible & pmask
         if _any(visible):  # most cameras see none of a block's points: skip their taps
             w = _camera_weight(cw_ptr, b, n, offs_p, visible, P, N, HAS_WEIGHTS)
@@ -184,18 +189,19 @@ def _forward_kernel(
     )
 
 
-@triton.autotune(configs=tuning_configs(_BACKWARD_CONFIGS), key=["N", "C", "ATOMIC"], reset_to_zero=["gfeat_ptr"])
 @triton.jit
-def _backward_kernel(
+def _polar_sample_bwd_body(
     grad_ptr, feat_ptr, l2i_ptr, cells_ptr, z_ptr, cw_ptr, gfeat_ptr, gz_ptr, gcw_ptr, keys_ptr, tapw_ptr,
     P, N, Hf, Wf, C, num_pixels, img_h, img_w, sx, sy,
-    HAS_WEIGHTS: tl.constexpr, ATOMIC: tl.constexpr, BLOCK_P: tl.constexpr, BLOCK_C: tl.constexpr,
+    MIN_DEPTH: tl.constexpr, HAS_WEIGHTS: tl.constexpr, ATOMIC: tl.constexpr, BLOCK_P: tl.constexpr,
+    BLOCK_C: tl.constexpr,
 ):  # fmt: skip
-    """Gradients of :func:`_forward_kernel` for ``BLOCK_P`` points; grid (cdiv(P, BLOCK_P), B).
+    """Gradients of :func:`_polar_sample_fwd_kernel` for ``BLOCK_P`` points; grid (cdiv(P, BLOCK_P), B).
 
     Per camera: the four tap tiles give four dot products with the output gradient g [BLOCK_P, C],
     from which d out/d w (the bilinear sample . g) and d out/d z (the bilinear derivative along the
-    projected motion of the point as z changes) follow without leaving registers.
+    projected motion of the point as z changes) follow without leaving registers. ATOMIC: the
+    feature gradient is added into ``gfeat_ptr``; otherwise the taps go to ``keys_ptr``/``tapw_ptr``.
     """
     b = tl.program_id(1)
     offs_p = tl.program_id(0) * BLOCK_P + tl.arange(0, BLOCK_P)
@@ -209,7 +215,7 @@ def _backward_kernel(
     grad_z = tl.zeros((BLOCK_P,), dtype=tl.float32)
     for n in range(N):
         cam = b * N + n
-        visible, fx, fy, dfx_dz, dfy_dz = _project(l2i_ptr + cam * 16, x, y, z, img_h, img_w, sx, sy)
+        visible, fx, fy, dfx_dz, dfy_dz = _project(l2i_ptr + cam * 16, x, y, z, img_h, img_w, sx, sy, MIN_DEPTH)
         visible = visible & pmask
         entry = ((cam * P).to(tl.int64) + offs_p) * 4
         sample_dot = tl.zeros((BLOCK_P,), dtype=tl.float32)
@@ -250,8 +256,42 @@ def _backward_kernel(
     tl.store(gz_ptr + rows, grad_z.to(gz_ptr.dtype.element_ty), mask=pmask)
 
 
-_launch_forward = TunedLauncher(_forward_kernel)
-_launch_backward = TunedLauncher(_backward_kernel)
+@triton.autotune(configs=tuning_configs(_BACKWARD_CONFIGS), key=["N", "C"], reset_to_zero=["gfeat_ptr"])
+@_WEIGHTS
+@triton.jit
+def _polar_sample_bwd_kernel(
+    grad_ptr, feat_ptr, l2i_ptr, cells_ptr, z_ptr, cw_ptr, gfeat_ptr, gz_ptr, gcw_ptr,
+    P, N, Hf, Wf, C, img_h, img_w, sx, sy,
+    MIN_DEPTH: tl.constexpr, HAS_WEIGHTS: tl.constexpr, BLOCK_P: tl.constexpr, BLOCK_C: tl.constexpr,
+):  # fmt: skip
+    """Atomic backward: the feature gradient is added into ``gfeat`` (B*N*Hf*Wf, C) float32 zeros."""
+    _polar_sample_bwd_body(
+        grad_ptr, feat_ptr, l2i_ptr, cells_ptr, z_ptr, cw_ptr, gfeat_ptr, gz_ptr, gcw_ptr, None, None,
+        P, N, Hf, Wf, C, 0, img_h, img_w, sx, sy, MIN_DEPTH, HAS_WEIGHTS, True, BLOCK_P, BLOCK_C,
+    )  # fmt: skip
+
+
+@triton.autotune(configs=tuning_configs(_BACKWARD_CONFIGS), key=["N", "C"])
+@_WEIGHTS
+@triton.jit
+def _polar_sample_bwd_taps_kernel(
+    grad_ptr, feat_ptr, l2i_ptr, cells_ptr, z_ptr, cw_ptr, gz_ptr, gcw_ptr, keys_ptr, tapw_ptr,
+    P, N, Hf, Wf, C, num_pixels, img_h, img_w, sx, sy,
+    MIN_DEPTH: tl.constexpr, HAS_WEIGHTS: tl.constexpr, BLOCK_P: tl.constexpr, BLOCK_C: tl.constexpr,
+):  # fmt: skip
+    """Deterministic backward: each tap's flat feature pixel and weight go to ``keys``/``tapw``
+    (B, N, P, 4), for :func:`polarbev.kernels.segment_gather.gather_by_key`."""
+    _polar_sample_bwd_body(
+        grad_ptr, feat_ptr, l2i_ptr, cells_ptr, z_ptr, cw_ptr, None, gz_ptr, gcw_ptr, keys_ptr, tapw_ptr,
+        P, N, Hf, Wf, C, num_pixels, img_h, img_w, sx, sy, MIN_DEPTH, HAS_WEIGHTS, False, BLOCK_P, BLOCK_C,
+    )  # fmt: skip
+
+
+def _prepared(
+    features: torch.Tensor, lidar2img: torch.Tensor, cells: torch.Tensor, heights: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The kernels' tensor inputs: contiguous, lidar2img and cells in float32."""
+    return features.contiguous(), lidar2img.float().contiguous(), cells.float().contiguous(), heights.contiguous()
 
 
 def _geometry(features: torch.Tensor, image_size: tuple[int, int]) -> tuple[float, float, float, float]:
@@ -260,33 +300,11 @@ def _geometry(features: torch.Tensor, image_size: tuple[int, int]) -> tuple[floa
     return float(height), float(width), features.shape[3] / width, features.shape[2] / height
 
 
-def _dtypes(
-    features: torch.Tensor, heights: torch.Tensor, camera_weights: torch.Tensor | None
-) -> tuple[torch.dtype, torch.dtype, torch.dtype | None]:
-    """The dtypes that, with the shapes, pick a tuned config (part of the launchers' keys)."""
-    return features.dtype, heights.dtype, None if camera_weights is None else camera_weights.dtype
+def _grid(points: int, batch: int):
+    def grid(meta: dict) -> tuple[int, int]:
+        return (triton.cdiv(points, meta["BLOCK_P"]), batch)
 
-
-def prepare_inputs(
-    features: torch.Tensor,
-    lidar2img: torch.Tensor,
-    cells: torch.Tensor,
-    heights: torch.Tensor,
-    camera_weights: torch.Tensor | None,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
-    """The launchers' inputs made contiguous, lidar2img and cells in float32, after checking the device.
-
-    Callers that keep the prepared tensors (the eager autograd function saves them for its
-    backward) can pass them back with ``prepared=True`` and skip this work.
-    """
-    check_inputs(features, lidar2img, cells, heights, *([] if camera_weights is None else [camera_weights]))
-    return (
-        features.contiguous(),
-        lidar2img.to(torch.float32).contiguous(),
-        cells.to(torch.float32).contiguous(),
-        heights.contiguous(),
-        None if camera_weights is None else camera_weights.contiguous(),
-    )
+    return grid
 
 
 def polar_sample_forward(
@@ -297,9 +315,10 @@ def polar_sample_forward(
     camera_weights: torch.Tensor | None,
     image_size: tuple[int, int],
     *,
-    prepared: bool = False,
+    min_depth: float,
+    poison: bool = False,
 ) -> torch.Tensor:
-    """Fused forward of :func:`polarbev.reference.polar_sample`.
+    """Fused forward of ``polar_sample`` (arguments checked by the caller).
 
     Args:
         features: (B, N, Hf, Wf, C) channels-last, float32/float16/bfloat16.
@@ -308,63 +327,23 @@ def polar_sample_forward(
         heights: (B, P) cell z metres.
         camera_weights: (B, P, N) or None.
         image_size: (H, W) input pixels.
-        prepared: the inputs come from :func:`prepare_inputs` already.
+        min_depth: points at depth <= this (metres) are invisible.
+        poison: NaN-fill the output before the kernel writes it.
 
     Returns:
         (B, P, C) in the dtype of ``features``.
     """
-    if not prepared:
-        features, lidar2img, cells, heights, camera_weights = prepare_inputs(
-            features, lidar2img, cells, heights, camera_weights
-        )
+    features, lidar2img, cells, heights = _prepared(features, lidar2img, cells, heights)
     batch, cameras, feat_h, feat_w, channels = features.shape
     points = cells.shape[0]
-    out = new_output((batch, points, channels), features.dtype, features.device)
-    if out.numel() == 0:
-        return out
-
-    def grid(meta: dict) -> tuple[int, int]:
-        return (triton.cdiv(points, meta["BLOCK_P"]), batch)
-
-    key = (cameras, channels, *_dtypes(features, heights, camera_weights))
-    _launch_forward(
-        grid, key, features, lidar2img, cells, heights, heights if camera_weights is None else camera_weights, out,
-        points, cameras, feat_h, feat_w, channels, *_geometry(features, image_size),
-        HAS_WEIGHTS=camera_weights is not None, BLOCK_C=triton.next_power_of_2(channels),
-    )  # fmt: skip
+    out = new_output((batch, points, channels), features.dtype, features.device, poison)
+    if out.numel() > 0:
+        weights = None if camera_weights is None else camera_weights.contiguous()
+        _polar_sample_fwd_kernel[_grid(points, batch)](
+            features, lidar2img, cells, heights, weights, out, points, cameras, feat_h, feat_w, channels,
+            *_geometry(features, image_size), MIN_DEPTH=min_depth, BLOCK_C=triton.next_power_of_2(channels),
+        )  # fmt: skip
     return out
-
-
-class GradientBuffers(NamedTuple):
-    """The outputs of an atomic backward: feature gradient (B, N, Hf, Wf, C) float32 zeros (the
-    atomics add into it), height gradient (B, P) and camera-weight gradient (B, P, N) or None,
-    unwritten, in the dtypes of the heights and the camera weights."""
-
-    grad_features: torch.Tensor
-    grad_heights: torch.Tensor
-    grad_camera_weights: torch.Tensor | None
-
-
-def _new_small_gradients(
-    heights: torch.Tensor, camera_weights: torch.Tensor | None
-) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """Unwritten (B, P) height and (B, P, N) camera-weight gradient buffers (None without weights)."""
-    grad_z = new_output(tuple(heights.shape), heights.dtype, heights.device)
-    if camera_weights is None:
-        return grad_z, None
-    return grad_z, new_output(tuple(camera_weights.shape), camera_weights.dtype, camera_weights.device)
-
-
-def gradient_buffers(
-    features: torch.Tensor, heights: torch.Tensor, camera_weights: torch.Tensor | None
-) -> GradientBuffers:
-    """Allocate the atomic backward's outputs for these (prepared) inputs.
-
-    The eager autograd function allocates them in its forward: on the calling thread that costs
-    a few µs, on the autograd engine's device thread (where the backward runs) several times more.
-    """
-    grad_z, grad_w = _new_small_gradients(heights, camera_weights)
-    return GradientBuffers(torch.zeros(features.shape, dtype=torch.float32, device=features.device), grad_z, grad_w)
 
 
 def polar_sample_backward(
@@ -376,61 +355,49 @@ def polar_sample_backward(
     camera_weights: torch.Tensor | None,
     image_size: tuple[int, int],
     *,
-    deterministic: bool = False,
-    prepared: bool = False,
-    float32_grad_features: bool = False,
-    buffers: GradientBuffers | None = None,
+    min_depth: float,
+    deterministic: bool,
+    poison: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
     """Gradients of :func:`polar_sample_forward` with respect to features, heights and camera weights.
 
     Args:
-        grad_out: (B, P, C) gradient of the output.
+        grad_out: (B, P, C) gradient of the output; the other arguments as in the forward.
         deterministic: sum the feature gradient in a fixed order (no atomics) instead of scattering
             it with float32 atomics; costs a sort of the B*N*P*4 taps and a gather pass.
-        prepared: the inputs come from :func:`prepare_inputs` already.
-        float32_grad_features: return the feature gradient in float32, as accumulated, instead of
-            converting it to the features' dtype (the autograd engine converts it, without Python).
-        buffers: the atomic backward's outputs allocated already (:func:`gradient_buffers`, for these
-            inputs; each set is used once); ignored in deterministic mode.
+        poison: NaN-fill every buffer the kernels must write before they run.
 
     Returns:
         grad_features (B, N, Hf, Wf, C), grad_heights (B, P), grad_camera_weights (B, P, N) or None,
-        each in the dtype of its input (grad_features in float32 with ``float32_grad_features``).
+        each in the dtype of its input.
     """
-    if not prepared:
-        features, lidar2img, cells, heights, camera_weights = prepare_inputs(
-            features, lidar2img, cells, heights, camera_weights
-        )
+    features, lidar2img, cells, heights = _prepared(features, lidar2img, cells, heights)
+    weights = None if camera_weights is None else camera_weights.contiguous()
     batch, cameras, feat_h, feat_w, channels = features.shape
     points = cells.shape[0]
     device = features.device
+    grad_z = new_output(tuple(heights.shape), heights.dtype, device, poison)
+    grad_w = None if weights is None else new_output(tuple(weights.shape), weights.dtype, device, poison)
+    grid = _grid(points, batch)
+    inputs = (grad_out.contiguous(), features, lidar2img, cells, heights, weights)
+    sizes = (points, cameras, feat_h, feat_w, channels)
+    geometry = _geometry(features, image_size)
+    constexprs = {"MIN_DEPTH": min_depth, "BLOCK_C": triton.next_power_of_2(channels)}
+    if not deterministic:
+        grad_feat = torch.zeros(features.shape, dtype=torch.float32, device=device)
+        if grad_z.numel() > 0:
+            _polar_sample_bwd_kernel[grid](*inputs, grad_feat, grad_z, grad_w, *sizes, *geometry, **constexprs)
+        return grad_feat.to(features.dtype), grad_z, grad_w
     num_pixels = batch * cameras * feat_h * feat_w
-    if deterministic:
-        grad_z, grad_w = _new_small_gradients(heights, camera_weights)
-        grad_feat = torch.zeros(1, dtype=torch.float32, device=device)  # unused; a real pointer for the launcher
-        keys = torch.empty((batch, cameras, points, 4), dtype=torch.int32, device=device)
-        tap_w = new_output((batch, cameras, points, 4), torch.float32, device)
-    else:
-        grad_feat, grad_z, grad_w = buffers or gradient_buffers(features, heights, camera_weights)
-        keys = tap_w = grad_feat
+    keys = new_output((batch, cameras, points, 4), torch.int32, device, poison=False)
+    tap_w = new_output((batch, cameras, points, 4), torch.float32, device, poison)
     if grad_z.numel() > 0:
-
-        def grid(meta: dict) -> tuple[int, int]:
-            return (triton.cdiv(points, meta["BLOCK_P"]), batch)
-
-        key = (cameras, channels, deterministic, grad_out.dtype, *_dtypes(features, heights, camera_weights))
-        _launch_backward(
-            grid, key, grad_out.contiguous(), features, lidar2img, cells, heights,
-            heights if camera_weights is None else camera_weights,
-            grad_feat, grad_z, grad_z if grad_w is None else grad_w, keys, tap_w,
-            points, cameras, feat_h, feat_w, channels, num_pixels, *_geometry(features, image_size),
-            HAS_WEIGHTS=camera_weights is not None, ATOMIC=not deterministic,
-            BLOCK_C=triton.next_power_of_2(channels),
+        _polar_sample_bwd_taps_kernel[grid](
+            *inputs, grad_z, grad_w, keys, tap_w, *sizes, num_pixels, *geometry, **constexprs
         )  # fmt: skip
-    if deterministic:
-        entries = torch.arange(keys.numel(), device=device)
-        rows = (entries // (cameras * points * 4)) * points + (entries // 4) % points
-        grad_feat = gather_by_key(keys.reshape(-1), rows, tap_w.reshape(-1), grad_out.reshape(-1, channels), num_pixels)
-        grad_feat = grad_feat.view(features.shape)
-    grad_features = grad_feat if float32_grad_features else grad_feat.to(features.dtype)
-    return grad_features, grad_z, grad_w
+    entries = torch.arange(keys.numel(), device=device)
+    rows = (entries // (cameras * points * 4)) * points + (entries // 4) % points
+    grad_feat = gather_by_key(
+        keys.reshape(-1), rows, tap_w.reshape(-1), grad_out.reshape(-1, channels), num_pixels, poison=poison
+    )
+    return grad_feat.view(features.shape).to(features.dtype), grad_z, grad_w

@@ -7,8 +7,9 @@ flattened into one axis of B*C maps; a program owns ``BLOCK_M`` maps x ``BLOCK_S
 so the taps of a cell are computed once and reused for all its maps.
 
 - Forward: gathers, one writer per output element.
-- Backward: float32 atomic adds into the polar gradient, or, in deterministic mode, the taps are
-  written out and :mod:`polarbev.kernels.segment_gather` sums them in a fixed order.
+- Backward: float32 atomic adds into the polar gradient (``_polar_to_cartesian_bwd_kernel``), or,
+  in deterministic mode, the taps are written out (``_polar_to_cartesian_taps_kernel``) and
+  :mod:`polarbev.kernels.segment_gather` sums them in a fixed order.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import torch
 import triton
 import triton.language as tl
 
-from ._common import TunedLauncher, check_inputs, new_output, tuning_configs
+from ._common import new_output, tuning_configs
 from .segment_gather import gather_by_key
 
 _CONFIGS = [
@@ -60,7 +61,7 @@ def _tile(offs_m, offs_s, M, S):
 
 @triton.autotune(configs=tuning_configs(_CONFIGS), key=["M", "S", "AR"])
 @triton.jit
-def _forward_kernel(
+def _polar_to_cartesian_fwd_kernel(
     polar_ptr, idx_ptr, out_ptr, M, S, A, R, AR, r_top, BLOCK_M: tl.constexpr, BLOCK_S: tl.constexpr
 ):  # fmt: skip
     """out[m, s] = sum of the four taps of polar[m] at cell s; grid (cdiv(S, BLOCK_S), cdiv(M, BLOCK_M))."""
@@ -78,7 +79,7 @@ def _forward_kernel(
 
 @triton.autotune(configs=tuning_configs(_CONFIGS), key=["M", "S", "AR"], reset_to_zero=["grad_polar_ptr"])
 @triton.jit
-def _backward_kernel(
+def _polar_to_cartesian_bwd_kernel(
     grad_ptr, idx_ptr, grad_polar_ptr, M, S, A, R, AR, r_top, BLOCK_M: tl.constexpr, BLOCK_S: tl.constexpr
 ):  # fmt: skip
     """grad_polar[m, tap(s)] += weight(s) * grad[m, s] with float32 atomics; grid as the forward."""
@@ -95,7 +96,7 @@ def _backward_kernel(
 
 
 @triton.jit
-def _taps_kernel(idx_ptr, keys_ptr, weights_ptr, S, A, R, r_top, BLOCK_S: tl.constexpr):
+def _polar_to_cartesian_taps_kernel(idx_ptr, keys_ptr, weights_ptr, S, A, R, r_top, BLOCK_S: tl.constexpr):
     """keys[s, t], weights[s, t]: the four taps of every output cell, for the deterministic backward."""
     offs_s = tl.program_id(0) * BLOCK_S + tl.arange(0, BLOCK_S)
     smask = offs_s < S
@@ -110,10 +111,6 @@ def _taps_kernel(idx_ptr, keys_ptr, weights_ptr, S, A, R, r_top, BLOCK_S: tl.con
     tl.store(weights_ptr + 4 * offs_s + 3, w11, mask=smask)
 
 
-_launch_forward = TunedLauncher(_forward_kernel)
-_launch_backward = TunedLauncher(_backward_kernel)
-
-
 def _grid(maps: int, cells: int):
     def grid(meta: dict) -> tuple[int, int]:
         return (triton.cdiv(cells, meta["BLOCK_S"]), triton.cdiv(maps, meta["BLOCK_M"]))
@@ -121,33 +118,43 @@ def _grid(maps: int, cells: int):
     return grid
 
 
-def polar_to_cartesian_forward(polar: torch.Tensor, sample_indices: torch.Tensor) -> torch.Tensor:
-    """Fused forward of :func:`polarbev.reference.polar_to_cartesian`.
+def _polar_sizes(num_angular: int, num_radial: int) -> tuple[int, int, int, float]:
+    """The kernels' ``A, R, AR`` and ``r_top`` = max(R - 2, 0), the largest lower radial tap, as a float."""
+    return num_angular, num_radial, num_angular * num_radial, float(max(num_radial - 2, 0))
+
+
+def polar_to_cartesian_forward(
+    polar: torch.Tensor, sample_indices: torch.Tensor, *, poison: bool = False
+) -> torch.Tensor:
+    """Fused forward of ``polar_to_cartesian`` (arguments checked by the caller).
 
     Args:
         polar: (B, C, A, R) float32/float16/bfloat16 polar map.
         sample_indices: (X, Y, 2) fractional (angular, radial) index of every output cell.
+        poison: NaN-fill the output before the kernel writes it.
 
     Returns:
         (B, C, X, Y) in the dtype of ``polar``.
     """
-    check_inputs(polar, sample_indices)
     batch, channels, num_angular, num_radial = polar.shape
     out_x, out_y = sample_indices.shape[:2]
-    out = new_output((batch, channels, out_x, out_y), polar.dtype, polar.device)
-    if out.numel() == 0:
-        return out
-    maps, cells = batch * channels, out_x * out_y
-    _launch_forward(
-        _grid(maps, cells), (maps, cells, num_angular * num_radial, polar.dtype),
-        polar.contiguous(), sample_indices.to(torch.float32).contiguous(), out,
-        maps, cells, num_angular, num_radial, num_angular * num_radial, float(max(num_radial - 2, 0)),
-    )  # fmt: skip
+    out = new_output((batch, channels, out_x, out_y), polar.dtype, polar.device, poison)
+    if out.numel() > 0:
+        maps, cells = batch * channels, out_x * out_y
+        _polar_to_cartesian_fwd_kernel[_grid(maps, cells)](
+            polar.contiguous(), sample_indices.float().contiguous(), out, maps, cells,
+            *_polar_sizes(num_angular, num_radial),
+        )  # fmt: skip
     return out
 
 
 def polar_to_cartesian_backward(
-    grad_out: torch.Tensor, sample_indices: torch.Tensor, polar_shape: tuple[int, int, int, int], *, deterministic: bool
+    grad_out: torch.Tensor,
+    sample_indices: torch.Tensor,
+    polar_shape: tuple[int, int, int, int],
+    *,
+    deterministic: bool,
+    poison: bool = False,
 ) -> torch.Tensor:
     """Gradient of :func:`polar_to_cartesian_forward` with respect to the polar map.
 
@@ -156,30 +163,30 @@ def polar_to_cartesian_backward(
         sample_indices: (X, Y, 2) as in the forward.
         polar_shape: (B, C, A, R).
         deterministic: fixed-order sum (sort of the X*Y*4 taps and a gather) instead of atomics.
+        poison: NaN-fill every buffer the kernels must write before they run.
 
     Returns:
         (B, C, A, R) float32.
     """
-    check_inputs(grad_out, sample_indices)
     batch, channels, num_angular, num_radial = polar_shape
     maps, cells = batch * channels, grad_out.shape[2] * grad_out.shape[3]
-    indices = sample_indices.to(torch.float32).contiguous()
+    indices = sample_indices.float().contiguous()
     device = grad_out.device
+    num_angular, num_radial, num_taps, r_top = _polar_sizes(num_angular, num_radial)
     if not deterministic:
         grad = torch.zeros(polar_shape, dtype=torch.float32, device=device)
         if grad_out.numel() > 0:
-            _launch_backward(
-                _grid(maps, cells), (maps, cells, num_angular * num_radial, grad_out.dtype),
-                grad_out.contiguous(), indices, grad, maps, cells, num_angular, num_radial, num_angular * num_radial,
-                float(max(num_radial - 2, 0)),
-            )  # fmt: skip
+            _polar_to_cartesian_bwd_kernel[_grid(maps, cells)](
+                grad_out.contiguous(), indices, grad, maps, cells, num_angular, num_radial, num_taps, r_top
+            )
         return grad
-    keys = torch.empty((cells, 4), dtype=torch.int32, device=device)
-    weights = new_output((cells, 4), torch.float32, device)
+    keys = new_output((cells, 4), torch.int32, device, poison=False)
+    weights = new_output((cells, 4), torch.float32, device, poison)
     block_s = 256
-    r_top = float(max(num_radial - 2, 0))
-    _taps_kernel[(triton.cdiv(cells, block_s),)](indices, keys, weights, cells, num_angular, num_radial, r_top, block_s)
+    _polar_to_cartesian_taps_kernel[(triton.cdiv(cells, block_s),)](
+        indices, keys, weights, cells, num_angular, num_radial, r_top, block_s
+    )
     rows = torch.arange(cells * 4, device=device) // 4
     by_cell = grad_out.reshape(maps, cells).t()  # (X*Y, B*C)
-    grad = gather_by_key(keys.reshape(-1), rows, weights.reshape(-1), by_cell, num_angular * num_radial)
+    grad = gather_by_key(keys.reshape(-1), rows, weights.reshape(-1), by_cell, num_taps, poison=poison)
     return grad.t().contiguous().view(polar_shape)

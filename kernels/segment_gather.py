@@ -19,7 +19,7 @@ _BLOCK_E = 16
 
 
 @triton.jit
-def _gather_kernel(
+def _segment_gather_kernel(
     out_ptr, g_ptr, rows_ptr, w_ptr, offsets_ptr, C, BLOCK_E: tl.constexpr, BLOCK_C: tl.constexpr
 ):  # fmt: skip
     """out[s, c] = sum over e in [offsets[s], offsets[s+1]) of w[e] * g[rows[e], c]; grid (S, cdiv(C, BLOCK_C))."""
@@ -40,7 +40,7 @@ def _gather_kernel(
 
 
 def gather_by_key(
-    keys: torch.Tensor, rows: torch.Tensor, weights: torch.Tensor, g: torch.Tensor, num_keys: int
+    keys: torch.Tensor, rows: torch.Tensor, weights: torch.Tensor, g: torch.Tensor, num_keys: int, *, poison: bool
 ) -> torch.Tensor:
     """Deterministic ``out.index_add_(0, keys, weights[:, None] * g[rows])``.
 
@@ -50,6 +50,7 @@ def gather_by_key(
         weights: (E,) float32 weight of every entry.
         g: (M, C) source rows.
         num_keys: number of destination rows.
+        poison: NaN-fill the output before the kernel writes it.
 
     Returns:
         (num_keys, C) float32.
@@ -58,11 +59,11 @@ def gather_by_key(
     sorted_keys, order = torch.sort(keys, stable=True)
     boundaries = torch.arange(num_keys + 1, device=keys.device, dtype=sorted_keys.dtype)
     offsets = torch.searchsorted(sorted_keys, boundaries).to(torch.int32)
-    out = new_output((num_keys, channels), torch.float32, g.device)
+    out = new_output((num_keys, channels), torch.float32, g.device, poison)
     if out.numel() == 0:
         return out
     block_c = min(triton.next_power_of_2(channels), 128)
-    _gather_kernel[(num_keys, triton.cdiv(channels, block_c))](
+    _segment_gather_kernel[(num_keys, triton.cdiv(channels, block_c))](
         out, g.contiguous(), rows[order].to(torch.int32), weights[order].contiguous(), offsets, channels,
         BLOCK_E=_BLOCK_E, BLOCK_C=block_c,
     )  # fmt: skip

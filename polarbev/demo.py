@@ -27,6 +27,7 @@ from typing import Any
 
 import torch
 
+from polarbev import runtime
 from polarbev.config import preset
 from polarbev.metrics import IoUMetric, PanopticMetric
 from polarbev.model import PolarBEV
@@ -64,7 +65,7 @@ def cache_root(override: str | Path | None = None) -> Path:
     """``override``, else ``$POLARBEV_CACHE``, else ``~/.cache/polarbev``."""
     if override is not None:
         return Path(override).expanduser()
-    return Path(os.environ.get("POLARBEV_CACHE", Path.home() / ".cache" / "polarbev")).expanduser()
+    return runtime.cache_dir()
 
 
 def ensure_dataset(root: Path, spec: DatasetSpec, workers: int, progress: bool = True) -> Path:

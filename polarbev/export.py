@@ -22,13 +22,10 @@ centerness (B, 1, X, Y)) of :class:`FlatOutputs` instead of the model's nested d
 
 from __future__ import annotations
 
-import contextlib
 import copy
 import importlib.util
 import json
-import os
 import warnings
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, Literal
 
@@ -40,6 +37,7 @@ from polarbev.config import PolarBEVConfig
 from polarbev.geometry import ring_rig_lidar2img
 from polarbev.model import PolarBEV
 from polarbev.model.validation import check_inputs
+from polarbev.runtime import set_backend
 
 Exporter = Literal["dynamo", "torchscript"]
 
@@ -66,21 +64,6 @@ class FlatOutputs(nn.Module):
     def forward(self, images: torch.Tensor, lidar2img: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         outputs = self.model(images, lidar2img)
         return outputs["segmentation"], outputs["offset"], outputs["centerness"]
-
-
-@contextlib.contextmanager
-def forced_backend(name: str) -> Iterator[None]:
-    """Set ``POLARBEV_BACKEND`` to ``name`` for the duration of the block (``polarbev.ops`` reads it
-    at every call), then restore the previous value."""
-    previous = os.environ.get("POLARBEV_BACKEND")
-    os.environ["POLARBEV_BACKEND"] = name
-    try:
-        yield
-    finally:
-        if previous is None:
-            del os.environ["POLARBEV_BACKEND"]
-        else:
-            os.environ["POLARBEV_BACKEND"] = previous
 
 
 def input_shapes(config: PolarBEVConfig, batch: int | str = "B") -> dict[str, tuple[int | str, ...]]:
@@ -148,7 +131,7 @@ def export_onnx(
     _check_example(cpu_model, images, lidar2img)
     # The exporters restore the wrapper's training flag recursively afterwards: build it in eval mode.
     wrapper = FlatOutputs(cpu_model).eval()
-    with forced_backend("reference"), torch.no_grad(), warnings.catch_warnings():
+    with set_backend("reference"), torch.no_grad(), warnings.catch_warnings():
         warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)
         if exporter == "dynamo":
             batch = torch.export.Dim("batch", min=1, max=1024)
@@ -263,7 +246,7 @@ def compare_onnx(
     and gets its training flag back afterwards.
     """
     training = model.training
-    with forced_backend("reference"):
+    with set_backend("reference"):
         expected = FlatOutputs(model).eval()(images, lidar2img)
     model.train(training)
     got = runner(images, lidar2img)

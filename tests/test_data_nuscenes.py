@@ -20,11 +20,11 @@ from nuscenes.utils.splits import create_splits_scenes
 
 from polarbev.config import CAMERA_NAMES, SETTING1, SETTING2, ImageConfig
 from polarbev.data import NuScenesBEV, collate, make_dataloader
-from polarbev.data.ground import ground_texture
-from polarbev.data.render import SceneMesh
-from polarbev.data.scene import SceneObject, plan_scene
 from polarbev.data.synthetic import render_sample, scene_names, visible_fractions, write_synthetic_dataset
-from polarbev.data.tables import Tokens, visibility_token
+from polarbev.data.synthetic.ground import ground_texture
+from polarbev.data.synthetic.render import SceneMesh
+from polarbev.data.synthetic.scene import SceneObject, plan_scene
+from polarbev.data.synthetic.tables import Tokens, visibility_token
 from polarbev.data.transforms import resize_crop_for
 
 matplotlib.use("Agg")
@@ -253,6 +253,21 @@ def test_sample_without_all_cameras_is_named(dataroot: Path, tmp_path: Path) -> 
         ValueError, match=rf"sample {victim['sample_token']} .* no sample_data for \['CAM_FRONT_RIGHT'\]"
     ):
         NuScenesBEV(copy, "v1.0-mini", "train")
+
+
+def test_non_finite_calibration_is_named(dataroot: Path, nusc: NuScenes, monkeypatch: pytest.MonkeyPatch) -> None:
+    sample = nusc.get("sample", NuScenesBEV(dataroot, "v1.0-mini", "val", image=INPUT, nusc=nusc).entries[0].token)
+    calibration = nusc.get(
+        "calibrated_sensor", nusc.get("sample_data", sample["data"]["CAM_BACK"])["calibrated_sensor_token"]
+    )
+    intrinsic = [list(row) for row in calibration["camera_intrinsic"]]
+    intrinsic[0][0] = math.nan
+    monkeypatch.setitem(calibration, "camera_intrinsic", intrinsic)
+    dataset = NuScenesBEV(dataroot, "v1.0-mini", "val", image=INPUT, nusc=nusc)
+    with pytest.raises(
+        ValueError, match=rf"sample {sample['token']}: lidar2img of \['CAM_BACK'\] .*finite calibration"
+    ):
+        dataset[0]
 
 
 def test_dataloader_with_worker_processes(train_set: NuScenesBEV) -> None:

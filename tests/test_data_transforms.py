@@ -10,7 +10,7 @@ import pytest
 from pyquaternion import Quaternion
 
 from polarbev.config import CAMERA_NAMES, IMAGE_448x960, ImageConfig
-from polarbev.data.rig import RIG
+from polarbev.data.synthetic.rig import RIG
 from polarbev.data.transforms import (
     adjust_intrinsics,
     flat_pose_matrix,

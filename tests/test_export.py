@@ -12,8 +12,8 @@ from polarbev.export import (
     example_inputs,
     export_onnx,
     export_program,
-    forced_backend,
 )
+from polarbev.runtime import set_backend
 
 MAX_ABS_DIFF = 1e-3
 """fp32 bound on |onnxruntime - PyTorch| for every output (measured: about 1e-5)."""
@@ -81,7 +81,7 @@ def test_torch_export_runs_any_batch_and_keeps_the_fused_ops_as_custom_ops(model
     assert custom_ops_in(reference_program) == set()
     pytest.importorskip("triton")
     monkeypatch.setenv("TRITON_INTERPRET", "1")
-    with forced_backend("triton"):
+    with set_backend("triton"):
         fused_program = export_program(model)
     monkeypatch.delenv("TRITON_INTERPRET")
     assert custom_ops_in(fused_program) == {"polarbev::polar_sample", "polarbev::polar_to_cartesian"}

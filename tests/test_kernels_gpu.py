@@ -5,14 +5,17 @@ Shapes: B in {1, 4}, 6 cameras, 64 channels, 400 x 100 polar cells (40 000 point
 400 x 100 polar map to the 200 x 200 Cartesian grid.
 """
 
-import os
+import re
 
 import pytest
 import torch
 
 from polarbev import ops, reference
 from polarbev.ops.testing import (
+    bad_polar_sample_calls,
+    bad_polar_to_cartesian_calls,
     check_deterministic_polar_sample,
+    fresh_generator,
     polar_sample_case,
     polar_sample_outputs,
     polar_to_cartesian_case,
@@ -33,11 +36,6 @@ def kernels_and_poison(monkeypatch):
     ops.set_deterministic(False)
     yield
     ops.set_deterministic(None)
-
-
-def fresh_generator() -> tuple[torch.Generator, int]:
-    seed = int.from_bytes(os.urandom(4), "little")
-    return torch.Generator().manual_seed(seed), seed
 
 
 def sample_problem(batch: int, shape: str, dtype: torch.dtype):
@@ -100,47 +98,15 @@ def test_inductor_compiles_around_the_ops():
         assert relative_error(got[key], expected[key]) <= 1e-5, f"{key} seed={seed}"
 
 
-def test_direct_launches_equal_the_reference_and_new_specialisations_compile(monkeypatch):
-    """After a key's first calls (the autotuner, then Triton's JIT), polar_sample's kernels launch
-    without the JIT and still equal the reference on fresh NaN-poisoned outputs. Features at an
-    address not 16-byte aligned, and a point count not divisible by 16, are new specialisations:
-    they go through the JIT (which compiles for them) and are equal too."""
-    from polarbev.kernels import polar_sample as sample_kernels
-    from triton.runtime.jit import JITFunction
+@pytest.mark.parametrize("name", list(bad_polar_sample_calls()))
+def test_polar_sample_kernel_path_names_the_wrong_argument(name):
+    call, message = bad_polar_sample_calls("cuda")[name]
+    with pytest.raises(ValueError, match="^" + re.escape(message)):
+        call(ops.polar_sample)
 
-    assert sample_kernels._launch_forward.direct and sample_kernels._launch_backward.direct
-    jit_run = JITFunction.run
-    jit_launches = []
 
-    def counting_run(self, *args, **kwargs):
-        jit_launches.append(self.fn.__name__)
-        return jit_run(self, *args, **kwargs)
-
-    monkeypatch.setattr(JITFunction, "run", counting_run)
-    generator, seed = fresh_generator()
-
-    def check(points: int, misaligned_features: bool) -> None:
-        case = polar_sample_case(
-            1, 6, (28, 60), 40, points, (224, 480), generator=generator, device="cuda"
-        )  # 40 channels: a key no other test uses
-        if misaligned_features:
-            storage = torch.empty(case.features.numel() + 1, device="cuda")
-            case.features = storage[1:].view(case.features.shape).copy_(case.features)
-            assert case.features.data_ptr() % 16 != 0
-        grad_out = torch.randn(1, points, 40, generator=generator).cuda()
-        kernel = polar_sample_outputs(ops.polar_sample, case, grad_out)
-        expected = polar_sample_outputs(reference.polar_sample, case, grad_out, torch.float64)
-        for key, value in kernel.items():
-            assert relative_error(value, expected[key]) <= TOLERANCE[torch.float32], f"{key} seed={seed}"
-
-    for _ in range(2):  # tunes, then compiles for this specialisation
-        check(4000, misaligned_features=False)
-    jit_launches.clear()
-    check(4000, misaligned_features=False)
-    assert jit_launches == []
-    for points, misaligned in ((4000, True), (4001, False)):
-        check(points, misaligned)
-        assert sorted(jit_launches) == ["_backward_kernel", "_forward_kernel"], (points, misaligned)
-        jit_launches.clear()
-        check(points, misaligned)
-        assert jit_launches == [], (points, misaligned)
+@pytest.mark.parametrize("name", list(bad_polar_to_cartesian_calls()))
+def test_polar_to_cartesian_kernel_path_names_the_wrong_argument(name):
+    call, message = bad_polar_to_cartesian_calls("cuda")[name]
+    with pytest.raises(ValueError, match="^" + re.escape(message)):
+        call(ops.polar_to_cartesian)

@@ -9,6 +9,7 @@ Small shapes, float32 and float16 (the interpreter has no bf16 maths and no fp16
 
 import math
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -37,7 +38,10 @@ else:
     from polarbev import ops, reference
     from polarbev.ops.oracle import load_oracle
     from polarbev.ops.testing import (
+        bad_polar_sample_calls,
+        bad_polar_to_cartesian_calls,
         check_deterministic_polar_sample,
+        fresh_generator,
         polar_sample_case,
         polar_sample_outputs,
         polar_to_cartesian_case,
@@ -47,10 +51,6 @@ else:
 
     TOLERANCE = {torch.float32: 1e-5, torch.float16: 1e-2}
     IMAGE = (24, 40)
-
-    def fresh_generator() -> tuple[torch.Generator, int]:
-        seed = int.from_bytes(os.urandom(4), "little")
-        return torch.Generator().manual_seed(seed), seed
 
     @pytest.fixture(scope="module")
     def oracle():
@@ -63,8 +63,11 @@ else:
         ops.set_deterministic(None)
 
     def test_kernels_are_interpreted_and_outputs_poisoned():
-        for kernel in (sample_kernels._forward_kernel, resample_kernels._forward_kernel):
-            assert type(kernel.fn).__name__ == "InterpretedFunction"
+        kernels = (sample_kernels._polar_sample_fwd_kernel, resample_kernels._polar_to_cartesian_fwd_kernel)
+        for kernel in kernels:
+            while type(kernel).__name__ in ("Autotuner", "Heuristics"):
+                kernel = kernel.fn
+            assert type(kernel).__name__ == "InterpretedFunction"
         assert os.environ["POLARBEV_POISON_OUTPUTS"] == "1"
 
     def test_ops_call_the_kernels(monkeypatch):
@@ -80,29 +83,9 @@ else:
         ops.polar_sample(*case.args(), image_size=case.image_size)
         assert calls == [1]
 
-    def test_launches_after_the_first_skip_the_autotuner_and_write_every_output(monkeypatch):
-        """The first call of a key runs the autotuner; later calls of that key launch the kernel with
-        the chosen config directly, and still equal the reference on fresh (NaN-poisoned) outputs."""
-        generator, seed = fresh_generator()
-        channels = 11  # a key no other test uses, so the first call here is the key's first
-        cases = [polar_sample_case(1, 3, (4, 6), channels, 29, IMAGE, generator=generator) for _ in range(2)]
-        grads = [torch.randn(1, 29, channels, generator=generator) for _ in range(2)]
-        polar_sample_outputs(ops.polar_sample, cases[0], grads[0])
-        for launcher in (sample_kernels._launch_forward, sample_kernels._launch_backward):
-            assert any(key[1] == channels for key in launcher.chosen), launcher.kernel.base_fn.__name__
-
-        def no_autotuner(*args, **kwargs):
-            raise AssertionError("the autotuner ran for a key it had already tuned")
-
-        monkeypatch.setattr(type(sample_kernels._forward_kernel), "run", no_autotuner)
-        kernel = polar_sample_outputs(ops.polar_sample, cases[1], grads[1])
-        expected = polar_sample_outputs(reference.polar_sample, cases[1], grads[1], torch.float64)
-        for key, value in kernel.items():
-            assert relative_error(value, expected[key]) <= TOLERANCE[torch.float32], f"{key} seed={seed}"
-
     def test_a_second_backward_through_the_graph_writes_fresh_gradients():
-        """The eager function allocates the atomic backward's outputs in its forward; a second
-        backward through the same graph (retain_graph) must not add into the first one's."""
+        """A second backward through the same graph (retain_graph) gets its own gradients, not
+        the first one's added into."""
         generator, seed = fresh_generator()
         case = polar_sample_case(2, 3, (4, 6), 10, 31, IMAGE, generator=generator)
         grad_out = torch.randn(2, 31, 10, generator=generator)
@@ -116,30 +99,17 @@ else:
             for grad in (grad_first, grad_second):
                 assert relative_error(grad, expected[f"grad_{name}"]) <= TOLERANCE[torch.float32], f"{name} {seed=}"
 
-    def test_backward_buffers_are_allocated_only_when_a_graph_is_recorded(monkeypatch):
-        """Under no_grad, inputs that require grad must not make the forward allocate (and zero)
-        the backward's buffers; with grad on, the forward allocates them once for its backward."""
-        allocations = []
-        allocate = sample_kernels.gradient_buffers
+    @pytest.mark.parametrize("name", list(bad_polar_sample_calls()))
+    def test_polar_sample_kernel_path_names_the_wrong_argument(name):
+        call, message = bad_polar_sample_calls()[name]
+        with pytest.raises(ValueError, match="^" + re.escape(message)):
+            call(ops.polar_sample)
 
-        def counting(*args):
-            allocations.append(1)
-            return allocate(*args)
-
-        monkeypatch.setattr(sample_kernels, "gradient_buffers", counting)
-        generator, seed = fresh_generator()
-        case = polar_sample_case(1, 3, (4, 6), 10, 23, IMAGE, generator=generator)
-        grad_out = torch.randn(1, 23, 10, generator=generator)
-        features, heights, weights = (t.requires_grad_() for t in (case.features, case.heights, case.camera_weights))
-        with torch.no_grad():
-            out = ops.polar_sample(features, case.lidar2img, case.cells, heights, weights, image_size=case.image_size)
-        assert allocations == [] and out.grad_fn is None
-        expected = polar_sample_outputs(reference.polar_sample, case, grad_out, torch.float64)
-        assert relative_error(out, expected["out"]) <= TOLERANCE[torch.float32], f"seed={seed}"
-        kernel = polar_sample_outputs(ops.polar_sample, case, grad_out)
-        assert allocations == [1]
-        for key, value in kernel.items():
-            assert relative_error(value, expected[key]) <= TOLERANCE[torch.float32], f"{key} seed={seed}"
+    @pytest.mark.parametrize("name", list(bad_polar_to_cartesian_calls()))
+    def test_polar_to_cartesian_kernel_path_names_the_wrong_argument(name):
+        call, message = bad_polar_to_cartesian_calls()[name]
+        with pytest.raises(ValueError, match="^" + re.escape(message)):
+            call(ops.polar_to_cartesian)
 
     SAMPLE_CASES = {
         # name: (batch, cameras, (Hf, Wf), C, P, weights, dtype)
@@ -225,31 +195,6 @@ else:
             assert value.dtype == dtype, key
             assert relative_error(value, expected[key]) <= TOLERANCE[dtype], f"{key} seed={seed}"
             assert relative_error(value, from_oracle[key]) <= TOLERANCE[dtype], f"{key} seed={seed}"
-
-    @pytest.mark.parametrize("deterministic", [False, True], ids=["atomic", "deterministic"])
-    def test_eager_functions_equal_the_custom_ops(deterministic):
-        """ops.* in eager mode (polarbev.ops.eager) and torch.ops.polarbev.* (what torch.compile
-        traces) give bit-identical outputs and gradients."""
-        ops.set_deterministic(deterministic)
-        generator, seed = fresh_generator()
-        case = polar_sample_case(2, 6, (5, 7), 12, 29, IMAGE, generator=generator)
-        grad_out = torch.randn(2, 29, 12, generator=generator)
-
-        def custom_op(*args, image_size):
-            return torch.ops.polarbev.polar_sample(*args, list(image_size))
-
-        polar, indices = polar_to_cartesian_case(2, 3, (9, 5), (6, 7), generator=generator)
-        grad_cartesian = torch.randn(2, 3, 6, 7, generator=generator)
-        eager = polar_sample_outputs(ops.polar_sample, case, grad_out)
-        registered = polar_sample_outputs(custom_op, case, grad_out)
-        for key, value in polar_to_cartesian_outputs(ops.polar_to_cartesian, polar, indices, grad_cartesian).items():
-            eager[f"cartesian_{key}"] = value
-        resample = torch.ops.polarbev.polar_to_cartesian
-        for key, value in polar_to_cartesian_outputs(resample, polar, indices, grad_cartesian).items():
-            registered[f"cartesian_{key}"] = value
-        assert eager.keys() == registered.keys()
-        for key in eager:
-            assert torch.equal(eager[key], registered[key]), f"{key} seed={seed}"
 
     def test_opcheck_with_the_kernels():
         case = polar_sample_case(1, 2, (4, 5), 6, 13, IMAGE)

@@ -1,5 +1,6 @@
-"""nuScenes data for PolarBEV: the devkit-backed dataset, BEV labels, batching, and a synthetic
-nuScenes-format dataset generator (:mod:`polarbev.data.synthetic`)."""
+"""nuScenes data for PolarBEV: the devkit-backed dataset, BEV labels, batching, the nuScenes names they use
+(:mod:`polarbev.data.nuscenes_names`), and a synthetic nuScenes-format dataset generator
+(:mod:`polarbev.data.synthetic`, imported on its own)."""
 
 from polarbev.data.labels import BEVBoxes, footprint_cells, rasterise
 from polarbev.data.loader import collate, make_dataloader

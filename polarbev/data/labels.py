@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from polarbev.config import BEVGridConfig, VisibilityMode
+from polarbev.data.nuscenes_names import is_vehicle
 from polarbev.data.transforms import footprint_corners
 
 IGNORE = 255
@@ -23,11 +24,6 @@ CENTERNESS_SIGMA = 3.0
 """sigma (cells) of the centerness Gaussian exp(-d^2 / sigma^2)."""
 
 VISIBILITY_MODES: tuple[VisibilityMode, ...] = ("mask", "keep", "ignore")
-
-
-def is_vehicle(category: str) -> bool:
-    """A vehicle is any category whose name contains ``vehicle``."""
-    return "vehicle" in category
 
 
 @dataclass(frozen=True)

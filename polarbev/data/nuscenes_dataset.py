@@ -20,10 +20,9 @@ from nuscenes.nuscenes import NuScenes
 from nuscenes.utils.splits import create_splits_scenes
 from torch.utils.data import Dataset
 
-from polarbev.config import CAMERA_NAMES, SETTING2, BEVGridConfig, ImageConfig, VisibilityMode
+from polarbev.config import SETTING2, BEVGridConfig, ImageConfig, VisibilityMode
 from polarbev.data.labels import VISIBILITY_MODES, BEVBoxes, rasterise
-from polarbev.data.rig import LIDAR_CHANNEL
-from polarbev.data.tables import TABLE_NAMES
+from polarbev.data.nuscenes_names import CAMERA_NAMES, LIDAR_CHANNEL, TABLE_NAMES, VISIBILITY_TOKENS
 from polarbev.data.transforms import (
     FOOTPRINT_SIGNS,
     adjust_intrinsics,
@@ -85,9 +84,9 @@ def _annotation_boxes(nusc: Any, sample: dict[str, Any], bev_from_world: np.ndar
     """The sample's annotations as footprints in the BEV frame."""
     records = [nusc.get("sample_annotation", token) for token in sample["anns"]]
     for record in records:
-        if record["visibility_token"] not in ("1", "2", "3", "4"):
+        if record["visibility_token"] not in VISIBILITY_TOKENS:
             raise ValueError(
-                f"sample_annotation {record['token']}: visibility_token must be '1'..'4', "
+                f"sample_annotation {record['token']}: visibility_token must be one of {VISIBILITY_TOKENS}, "
                 f"got {record['visibility_token']!r}"
             )
     if not records:
@@ -156,6 +155,7 @@ class NuScenesBEV(Dataset):
     A sample is a dict: ``images`` float32 (6, 3, H, W) ImageNet-normalised; ``lidar2img`` float32
     (6, 4, 4) BEV point -> (u d, v d, d, 1) in input pixels; ``intrinsics`` float32 (6, 3, 3) of the
     input images; ``sample_token`` str; ``targets`` name -> :func:`polarbev.data.labels.rasterise` output.
+    Building a sample raises ``ValueError`` naming the sample and cameras whose ``lidar2img`` is not finite.
     """
 
     def __init__(
@@ -212,9 +212,17 @@ class NuScenesBEV(Dataset):
             images.append(image)
             intrinsics.append(adjusted)
             projections.append(lidar2img(adjusted, entry.cam_from_bev[camera]))
+        projection = np.stack(projections).astype(np.float32)
+        non_finite = ~np.isfinite(projection).all(axis=(1, 2))
+        if non_finite.any():
+            cameras = [CAMERA_NAMES[camera] for camera in np.flatnonzero(non_finite)]
+            raise ValueError(
+                f"sample {entry.token}: lidar2img of {cameras} has non-finite entries; expected finite calibration "
+                "(calibrated_sensor camera_intrinsic, translation, rotation and the ego poses)"
+            )
         return {
             "images": torch.from_numpy(np.stack(images)),
-            "lidar2img": torch.from_numpy(np.stack(projections).astype(np.float32)),
+            "lidar2img": torch.from_numpy(projection),
             "intrinsics": torch.from_numpy(np.stack(intrinsics).astype(np.float32)),
             "sample_token": entry.token,
             "targets": {name: rasterise(entry.boxes, grid, mode) for name, (grid, mode) in self.label_sets.items()},

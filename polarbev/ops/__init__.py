@@ -1,13 +1,24 @@
-"""The fused ops as the model calls them.
+"""The fused ops as the model calls them, one module per op.
 
-Each function here picks an implementation: the Triton kernel on CUDA tensors (when the
-kernels are available), the pure-torch reference otherwise or when the environment variable
-``POLARBEV_BACKEND=reference`` is set. Signatures and shapes are those of
-:mod:`polarbev.reference`. ``set_deterministic(True)`` (or ``POLARBEV_DETERMINISTIC=1``, or
+Each op picks an implementation by the backend in effect (:mod:`polarbev.runtime`): the
+Triton kernels through its ``torch.ops.polarbev.*`` registration on CUDA tensors, the
+pure-torch reference otherwise or under ``POLARBEV_BACKEND=reference`` /
+``set_backend("reference")``. Signatures and shapes are those of :mod:`polarbev.reference`.
+``set_deterministic(True)`` (or ``POLARBEV_DETERMINISTIC=1``, or
 ``torch.use_deterministic_algorithms(True)``) makes the kernels' backward passes atomic-free.
 """
 
-from polarbev.ops.determinism import deterministic, set_deterministic
-from polarbev.ops.dispatch import backend, polar_sample, polar_to_cartesian, ring_conv2d
+from polarbev.ops.polar_sample import polar_sample
+from polarbev.ops.polar_to_cartesian import polar_to_cartesian
+from polarbev.reference.ring_conv2d import ring_conv2d
+from polarbev.runtime import backend, deterministic, set_backend, set_deterministic
 
-__all__ = ["backend", "deterministic", "polar_sample", "polar_to_cartesian", "ring_conv2d", "set_deterministic"]
+__all__ = [
+    "backend",
+    "deterministic",
+    "polar_sample",
+    "polar_to_cartesian",
+    "ring_conv2d",
+    "set_backend",
+    "set_deterministic",
+]

@@ -10,19 +10,19 @@ It needs a source checkout (the ``.cpp`` files are not installed) and a C++ comp
 from __future__ import annotations
 
 import functools
-import os
 from pathlib import Path
 from types import ModuleType
 
 import torch
+
+from polarbev import runtime
 
 SOURCES = (Path(__file__).resolve().parents[2] / "csrc_ref" / "polar_ops.cpp",)
 
 
 def cache_dir() -> Path:
     """Where the compiled oracle lives: one folder per torch version."""
-    root = Path(os.environ.get("POLARBEV_CACHE", Path.home() / ".cache" / "polarbev"))
-    return root / f"csrc_ref-torch{torch.__version__.replace('+', '_')}"
+    return runtime.cache_dir() / f"csrc_ref-torch{torch.__version__.replace('+', '_')}"
 
 
 @functools.cache

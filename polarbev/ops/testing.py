@@ -11,12 +11,26 @@ coordinates): there a float32 kernel and a float64 reference may rightly disagre
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+import os
+from collections.abc import Callable
+from dataclasses import dataclass, replace
 
 import torch
 
+from polarbev import runtime
 from polarbev.geometry import ring_rig_lidar2img
 from polarbev.reference.polar_sample import MIN_DEPTH, project_points
+
+
+def fresh_generator() -> tuple[torch.Generator, int]:
+    """A generator seeded from ``POLARBEV_TEST_SEED`` when set (to replay a failure), else at random; and its seed.
+
+    Tests put the seed into their failure messages, so ``POLARBEV_TEST_SEED=<seed>`` replays a failing draw.
+    """
+    seed = runtime.test_seed()
+    if seed is None:
+        seed = int.from_bytes(os.urandom(4), "little")
+    return torch.Generator().manual_seed(seed), seed
 
 
 @dataclass
@@ -37,6 +51,10 @@ class PolarSampleCase:
     def args(self) -> tuple:
         """Positional arguments of ``polar_sample`` (``image_size`` goes by keyword)."""
         return self.features, self.lidar2img, self.cells, self.heights, self.camera_weights
+
+    def call(self, function: Callable) -> torch.Tensor:
+        """``function`` (a ``polar_sample`` implementation) on this case."""
+        return function(*self.args(), image_size=self.image_size)
 
 
 def exact_front_camera(image_size: tuple[int, int]) -> torch.Tensor:
@@ -229,3 +247,65 @@ def check_deterministic_polar_sample(
     for key in first:
         assert torch.equal(first[key], second[key]), key
         assert relative_error(first[key], atomic[key]) <= tolerance, f"{key} seed={seed}"
+
+
+BadCall = tuple[Callable[[Callable], object], str]
+"""A call of an op implementation with one argument wrong, and the start of the error it must raise."""
+
+
+def bad_polar_sample_calls(device: torch.device | str = "cpu") -> dict[str, BadCall]:
+    """Every argument of ``polar_sample`` wrong in turn (B = 2, N = 3, P = 7, C = 6), with the expected message."""
+    case = polar_sample_case(2, 3, (4, 5), 6, 7, (24, 40), hard_cases=False, device=device)
+
+    def with_(**changes: object) -> Callable[[Callable], object]:
+        return lambda function: replace(case, **changes).call(function)
+
+    op = "polar_sample: "
+    return {
+        "features_4d": (with_(features=case.features[0]), op + "features must be (B, N, Hf, Wf, C), got (3, 4, 5, 6)"),
+        "features_int": (with_(features=case.features.long()), op + "features must be floating point"),
+        "lidar2img_cameras": (
+            with_(lidar2img=case.lidar2img[:, :2]),
+            op + "lidar2img must be (B, N, 4, 4) = (2, 3, 4, 4), got (2, 2, 4, 4)",
+        ),
+        "lidar2img_batch": (
+            with_(lidar2img=case.lidar2img[:1]),
+            op + "lidar2img must be (B, N, 4, 4) = (2, 3, 4, 4), got (1, 3, 4, 4)",
+        ),
+        "lidar2img_3x4": (
+            with_(lidar2img=case.lidar2img[:, :, :3]),
+            op + "lidar2img must be (B, N, 4, 4) = (2, 3, 4, 4), got (2, 3, 3, 4)",
+        ),
+        "cells_3": (with_(cells=torch.cat([case.cells, case.cells[:, :1]], 1)), op + "cells must be (P, 2) = (?, 2)"),
+        "heights_batch": (with_(heights=case.heights[:1]), op + "heights must be (B, P) = (2, 7), got (1, 7)"),
+        "heights_points": (with_(heights=case.heights[:, :6]), op + "heights must be (B, P) = (2, 7), got (2, 6)"),
+        "heights_int": (with_(heights=case.heights.long()), op + "heights must be floating point"),
+        "camera_weights_cameras": (
+            with_(camera_weights=case.camera_weights[..., :2]),
+            op + "camera_weights must be (B, P, N) = (2, 7, 3), got (2, 7, 2)",
+        ),
+        "camera_weights_2d": (
+            with_(camera_weights=case.camera_weights[..., 0]),
+            op + "camera_weights must be (B, P, N) = (2, 7, 3), got (2, 7)",
+        ),
+        "cells_device": (with_(cells=torch.empty(7, 2, device="meta")), op + "cells must be on features's device"),
+        "image_size_one": (with_(image_size=(24,)), op + "image_size must be (H, W), two positive integers"),
+        "image_size_zero": (with_(image_size=(0, 40)), op + "image_size must be (H, W), two positive integers"),
+    }
+
+
+def bad_polar_to_cartesian_calls(device: torch.device | str = "cpu") -> dict[str, BadCall]:
+    """Every argument of ``polar_to_cartesian`` wrong in turn, with the expected message."""
+    polar, indices = polar_to_cartesian_case(2, 3, (8, 5), (6, 4), device=device)
+
+    def call(polar: torch.Tensor, indices: torch.Tensor) -> Callable[[Callable], object]:
+        return lambda function: function(polar, indices)
+
+    op = "polar_to_cartesian: "
+    return {
+        "polar_3d": (call(polar[0], indices), op + "polar must be (B, C, D_ang, D_rad), got (3, 8, 5)"),
+        "polar_int": (call(polar.long(), indices), op + "polar must be floating point"),
+        "indices_3": (call(polar, torch.cat([indices, indices[..., :1]], -1)), op + "sample_indices must be (X, Y, 2)"),
+        "indices_2d": (call(polar, indices[0]), op + "sample_indices must be (X, Y, 2) = (?, ?, 2), got (4, 2)"),
+        "indices_device": (call(polar, indices.to("meta")), op + "sample_indices must be on polar's device"),
+    }

@@ -2,6 +2,6 @@
 
 from polarbev.reference.polar_sample import polar_sample
 from polarbev.reference.polar_to_cartesian import polar_to_cartesian
-from polarbev.reference.ring_conv import ring_conv2d
+from polarbev.reference.ring_conv2d import ring_conv2d
 
 __all__ = ["polar_sample", "polar_to_cartesian", "ring_conv2d"]

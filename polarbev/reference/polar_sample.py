@@ -10,8 +10,39 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from polarbev.reference.checks import expect_same_device, expect_shape, expect_size_pair
+
 MIN_DEPTH = 1e-5
 """Points at depth <= MIN_DEPTH (metres along the optical axis) are invisible."""
+
+
+def check_polar_sample_inputs(
+    features: torch.Tensor,
+    lidar2img: torch.Tensor,
+    cells: torch.Tensor,
+    heights: torch.Tensor,
+    camera_weights: torch.Tensor | None,
+    image_size: object,
+) -> tuple[int, int]:
+    """The one argument check of ``polar_sample`` (reference, kernels and fake implementation).
+
+    Raises ``ValueError`` naming the argument, the expected shape and the one received; returns
+    ``image_size`` as ``(H, W)`` integers.
+    """
+    op = "polar_sample"
+    batch, cameras, _, _, _ = expect_shape(
+        op, "features", features, [("B", None), ("N", None), ("Hf", None), ("Wf", None), ("C", None)]
+    )
+    expect_shape(op, "lidar2img", lidar2img, [("B", batch), ("N", cameras), ("4", 4), ("4", 4)])
+    points = expect_shape(op, "cells", cells, [("P", None), ("2", 2)])[0]
+    expect_shape(op, "heights", heights, [("B", batch), ("P", points)])
+    if camera_weights is not None:
+        expect_shape(op, "camera_weights", camera_weights, [("B", batch), ("P", points), ("N", cameras)])
+    expect_same_device(
+        op, ("features", features), ("lidar2img", lidar2img), ("cells", cells), ("heights", heights),
+        ("camera_weights", camera_weights),
+    )  # fmt: skip
+    return expect_size_pair(op, "image_size", image_size)
 
 
 def project_points(
@@ -69,12 +100,15 @@ def polar_sample(
 
     Returns:
         (B, P, C) fused features, in the dtype of ``features``.
+
+    Raises:
+        ValueError: an argument of the wrong shape, dtype or device (:func:`check_polar_sample_inputs`).
     """
+    height, width = check_polar_sample_inputs(features, lidar2img, cells, heights, camera_weights, image_size)
     batch, cameras, feat_h, feat_w, channels = features.shape
-    height, width = image_size
     compute_dtype = torch.promote_types(features.dtype, torch.float32)
     u, v, depth = project_points(lidar2img.to(compute_dtype), cells, heights.to(compute_dtype))
-    mask = visibility_mask(u, v, depth, image_size)
+    mask = visibility_mask(u, v, depth, (height, width))
     # grid_sample with align_corners=False maps normalised -1..1 onto pixel edges, so
     # normalised = 2 * u / W - 1 is exactly the feature coordinate u / s_x - 0.5.
     outside = torch.full_like(u, -2.0)

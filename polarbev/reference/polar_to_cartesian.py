@@ -5,6 +5,18 @@ from __future__ import annotations
 
 import torch
 
+from polarbev.reference.checks import expect_same_device, expect_shape
+
+
+def check_polar_to_cartesian_inputs(polar: torch.Tensor, sample_indices: torch.Tensor) -> None:
+    """The one argument check of ``polar_to_cartesian`` (reference, kernels and fake implementation):
+    polar (B, C, D_ang, D_rad), sample_indices (X, Y, 2), floating point, on one device; a
+    ``ValueError`` naming the argument, the expected shape and the one received otherwise."""
+    op = "polar_to_cartesian"
+    expect_shape(op, "polar", polar, [("B", None), ("C", None), ("D_ang", None), ("D_rad", None)])
+    expect_shape(op, "sample_indices", sample_indices, [("X", None), ("Y", None), ("2", 2)])
+    expect_same_device(op, ("polar", polar), ("sample_indices", sample_indices))
+
 
 def bilinear_taps(
     sample_indices: torch.Tensor, num_angular: int, num_radial: int
@@ -45,7 +57,11 @@ def polar_to_cartesian(polar: torch.Tensor, sample_indices: torch.Tensor) -> tor
 
     Returns:
         (B, C, X, Y) Cartesian map in the dtype of ``polar``.
+
+    Raises:
+        ValueError: an argument of the wrong shape, dtype or device (:func:`check_polar_to_cartesian_inputs`).
     """
+    check_polar_to_cartesian_inputs(polar, sample_indices)
     batch, channels, num_angular, num_radial = polar.shape
     out_x, out_y = sample_indices.shape[:2]
     compute_dtype = torch.promote_types(polar.dtype, torch.float32)

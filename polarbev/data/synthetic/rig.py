@@ -13,7 +13,6 @@ from dataclasses import dataclass
 import numpy as np
 from pyquaternion import Quaternion
 
-LIDAR_CHANNEL = "LIDAR_TOP"
 LIDAR_TRANSLATION = (0.94, 0.0, 1.84)
 LIDAR_ROTATION = Quaternion(axis=(0.0, 0.0, 1.0), angle=-math.pi / 2)
 """Sensor-to-ego pose of the lidar; like nuScenes, its x axis points to the right of the car."""
@@ -69,4 +68,4 @@ RIG: tuple[CameraSpec, ...] = (
     CameraSpec("CAM_BACK", 180.0, 110.0, (0.03, 0.0, 1.57), 1.0),
     CameraSpec("CAM_BACK_RIGHT", -110.0, 70.0, (1.04, -0.48, 1.57), 0.5),
 )
-"""The six cameras in :data:`polarbev.config.CAMERA_NAMES` order."""
+"""The six cameras in :data:`polarbev.data.nuscenes_names.CAMERA_NAMES` order."""

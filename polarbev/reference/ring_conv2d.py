@@ -6,6 +6,33 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from polarbev.reference.checks import expect_same_device, expect_shape
+
+
+def check_ring_conv2d_inputs(
+    x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, stride: int, residual: torch.Tensor | None
+) -> None:
+    """The one argument check of ``ring_conv2d``: shapes as in :func:`ring_conv2d`, odd kernel sizes,
+    ``stride`` >= 1, one device; a ``ValueError`` naming the argument otherwise."""
+    op = "ring_conv2d"
+    batch, in_channels, num_angular, num_radial = expect_shape(
+        op, "x", x, [("B", None), ("C_in", None), ("A", None), ("R", None)]
+    )
+    out_channels, _, kernel_h, kernel_w = expect_shape(
+        op, "weight", weight, [("C_out", None), ("C_in", in_channels), ("kh", None), ("kw", None)]
+    )
+    if kernel_h % 2 == 0 or kernel_w % 2 == 0:
+        raise ValueError(f"{op}: weight must have odd kernel sizes, got {kernel_h}x{kernel_w}")
+    if not isinstance(stride, int) or stride < 1:
+        raise ValueError(f"{op}: stride must be a positive integer, got {stride!r}")
+    if bias is not None:
+        expect_shape(op, "bias", bias, [("C_out", out_channels)])
+    if residual is not None:
+        out_size = [(num_angular - 1) // stride + 1, (num_radial - 1) // stride + 1]
+        dims = [("B", batch), ("C_out", out_channels), ("A_out", out_size[0]), ("R_out", out_size[1])]
+        expect_shape(op, "residual", residual, dims)
+    expect_same_device(op, ("x", x), ("weight", weight), ("bias", bias), ("residual", residual))
+
 
 def circular_pad_angular(x: torch.Tensor, pad: int) -> torch.Tensor:
     """Wrap ``pad`` rows of the angular axis (dim -2) around each side: (..., A, R) -> (..., A + 2 pad, R).
@@ -43,10 +70,12 @@ def ring_conv2d(
 
     Returns:
         (B, C_out, A_out, R_out) with ``A_out = floor((A - 1) / stride) + 1``, likewise R_out.
+
+    Raises:
+        ValueError: an argument of the wrong shape or device (:func:`check_ring_conv2d_inputs`).
     """
+    check_ring_conv2d_inputs(x, weight, bias, stride, residual)
     kernel_h, kernel_w = weight.shape[-2:]
-    if kernel_h % 2 == 0 or kernel_w % 2 == 0:
-        raise ValueError(f"ring_conv2d needs odd kernel sizes, got {kernel_h}x{kernel_w}")
     pad_h, pad_w = kernel_h // 2, kernel_w // 2
     if circular:
         out = F.conv2d(circular_pad_angular(x, pad_h), weight, bias, stride=stride, padding=(0, pad_w))

@@ -12,25 +12,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from polarbev.config import CAMERA_NAMES
-from polarbev.data.rig import LIDAR_CHANNEL
-
-TABLE_NAMES = (
-    "category",
-    "attribute",
-    "visibility",
-    "instance",
-    "sensor",
-    "calibrated_sensor",
-    "ego_pose",
-    "log",
-    "scene",
-    "sample",
-    "sample_data",
-    "sample_annotation",
-    "map",
-)
-"""The 13 tables of a nuScenes version folder."""
+from polarbev.data.nuscenes_names import CAMERA_NAMES, LIDAR_CHANNEL, TABLE_NAMES, VISIBILITY_LEVELS, VISIBILITY_TOKENS
 
 CATEGORIES = (
     "human.pedestrian.adult",
@@ -69,16 +51,10 @@ ATTRIBUTES = (
     "pedestrian.moving",
 )
 
-VISIBILITY_LEVELS = ("v0-40", "v40-60", "v60-80", "v80-100")
-"""Visibility token ``str(k + 1)`` is the k-th bin of the visible fraction over all cameras."""
-
 
 def visibility_token(fraction: float) -> str:
     """The nuScenes visibility token ("1".."4") of a visible fraction in [0, 1]."""
-    for level, upper in enumerate((0.4, 0.6, 0.8), start=1):
-        if fraction <= upper:
-            return str(level)
-    return "4"
+    return VISIBILITY_TOKENS[sum(fraction > upper for upper in (0.4, 0.6, 0.8))]
 
 
 class Tokens:
@@ -104,8 +80,8 @@ def static_tables(tokens: Tokens) -> dict[str, list[dict[str, Any]]]:
             for name in ATTRIBUTES
         ],
         "visibility": [
-            {"token": str(k + 1), "level": level, "description": f"visibility of whole object is {level[1:]} %"}
-            for k, level in enumerate(VISIBILITY_LEVELS)
+            {"token": token, "level": level, "description": f"visibility of whole object is {level[1:]} %"}
+            for token, level in zip(VISIBILITY_TOKENS, VISIBILITY_LEVELS, strict=True)
         ],
         "sensor": [
             {"token": tokens("sensor", channel), "channel": channel, "modality": "camera"} for channel in CAMERA_NAMES

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from polarbev.data.scene import SceneObject
+from polarbev.data.synthetic.scene import SceneObject
 
 Colour = tuple[int, int, int]
 

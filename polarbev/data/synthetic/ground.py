@@ -13,7 +13,7 @@ import math
 import cv2
 import numpy as np
 
-from polarbev.data.scene import RoadLayout, ScenePlan
+from polarbev.data.synthetic.scene import RoadLayout, ScenePlan
 
 TEXTURE_RESOLUTION = 0.1
 MAP_RESOLUTION = 0.1

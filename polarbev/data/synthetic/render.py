@@ -17,9 +17,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from polarbev.data.ground import texture_from_road
-from polarbev.data.scene import ScenePlan
-from polarbev.data.shapes import FACES, object_parts
+from polarbev.data.synthetic.ground import texture_from_road
+from polarbev.data.synthetic.scene import ScenePlan
+from polarbev.data.synthetic.shapes import FACES, object_parts
 from polarbev.data.transforms import footprint_corners
 
 NEAR = 0.1

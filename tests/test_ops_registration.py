@@ -3,8 +3,7 @@
 import pytest
 import torch
 
-from polarbev import ops, reference
-from polarbev.ops import dispatch, library
+from polarbev import ops, reference, runtime
 from polarbev.ops.testing import (
     polar_sample_case,
     polar_sample_outputs,
@@ -29,10 +28,25 @@ def test_backend_names(monkeypatch):
         ops.backend()
 
 
+def test_set_backend_overrides_the_environment_and_restores(monkeypatch):
+    monkeypatch.setenv("POLARBEV_BACKEND", "triton")
+    with ops.set_backend("reference"):
+        assert ops.backend() == "reference"
+        with ops.set_backend("auto"):
+            assert ops.backend() == "auto"
+        assert ops.backend() == "reference"
+    assert ops.backend() == "triton"
+    with pytest.raises(ValueError, match="set_backend"), ops.set_backend("cuda"):
+        pass
+    with pytest.raises(KeyError), ops.set_backend("reference"):
+        raise KeyError("restored on errors too")
+    assert ops.backend() == "triton"
+
+
 @pytest.mark.parametrize("name", ["auto", "reference"])
 def test_cpu_tensors_use_the_reference(monkeypatch, sample_case, name):
     monkeypatch.setenv("POLARBEV_BACKEND", name)
-    assert not dispatch.use_kernels(sample_case.features)
+    assert not runtime.use_kernels(sample_case.features)
     out = ops.polar_sample(*sample_case.args(), image_size=IMAGE)
     assert out.grad_fn is None or "Custom" not in type(out.grad_fn).__name__
     torch.testing.assert_close(out, reference.polar_sample(*sample_case.args(), image_size=IMAGE))
@@ -47,7 +61,24 @@ def test_forced_triton_refuses_cpu_tensors_outside_the_interpreter(monkeypatch, 
 
 def test_float64_never_goes_to_the_kernels(monkeypatch):
     monkeypatch.setenv("TRITON_INTERPRET", "1")
-    assert not library.kernels_run_on(torch.zeros(2, dtype=torch.float64))
+    assert not runtime.kernels_run_on(torch.zeros(2, dtype=torch.float64))
+    assert runtime.kernels_run_on(torch.zeros(2, dtype=torch.float16)) == runtime.TRITON_AVAILABLE
+
+
+def test_runtime_switches_read_the_environment(monkeypatch, tmp_path):
+    for name in ("POLARBEV_DEBUG", "POLARBEV_POISON_OUTPUTS", "POLARBEV_CACHE", "POLARBEV_TEST_SEED"):
+        monkeypatch.delenv(name, raising=False)
+    assert not runtime.debug_checks() and not runtime.poison_outputs() and runtime.test_seed() is None
+    assert runtime.cache_dir().name == "polarbev"
+    monkeypatch.setenv("POLARBEV_DEBUG", "1")
+    monkeypatch.setenv("POLARBEV_POISON_OUTPUTS", "1")
+    monkeypatch.setenv("POLARBEV_CACHE", str(tmp_path))
+    monkeypatch.setenv("POLARBEV_TEST_SEED", "1234")
+    assert runtime.debug_checks() and runtime.poison_outputs()
+    assert runtime.cache_dir() == tmp_path and runtime.test_seed() == 1234
+    monkeypatch.setenv("POLARBEV_TEST_SEED", "x")
+    with pytest.raises(ValueError, match="POLARBEV_TEST_SEED"):
+        runtime.test_seed()
 
 
 def test_deterministic_switch(monkeypatch):

@@ -1,7 +1,7 @@
 """Write a synthetic dataset in the nuScenes format (``v1.0-mini``), readable by the devkit.
 
-Each scene (:mod:`polarbev.data.scene`) is rendered through the six-camera rig
-(:mod:`polarbev.data.rig`) at every 2 Hz keyframe: the world is frozen at the sample (lidar)
+Each scene (:mod:`polarbev.data.synthetic.scene`) is rendered through the six-camera rig
+(:mod:`polarbev.data.synthetic.rig`) at every 2 Hz keyframe: the world is frozen at the sample (lidar)
 time and each camera sees it from the ego pose at its own trigger time, which is recorded in
 its own ``ego_pose`` record, as in nuScenes. Visibility tokens come from the renderer's z-buffer:
 the fraction of an object's pixels, over all six cameras, that no nearer object hides.
@@ -25,12 +25,13 @@ from nuscenes.utils.splits import create_splits_scenes
 from pyquaternion import Quaternion
 from tqdm import tqdm
 
-from polarbev.data.ground import drivable_mask, ground_texture
-from polarbev.data.lidar import lidar_sweep
-from polarbev.data.render import Rendered, SceneMesh, View, pose_mesh, render_view, texture_from_world
-from polarbev.data.rig import LIDAR_CHANNEL, LIDAR_ROTATION, LIDAR_TRANSLATION, RIG, CameraSpec
-from polarbev.data.scene import ScenePlan, plan_scene
-from polarbev.data.tables import Tokens, linked, static_tables, visibility_token, write_tables
+from polarbev.data.nuscenes_names import LIDAR_CHANNEL
+from polarbev.data.synthetic.ground import drivable_mask, ground_texture
+from polarbev.data.synthetic.lidar import lidar_sweep
+from polarbev.data.synthetic.render import Rendered, SceneMesh, View, pose_mesh, render_view, texture_from_world
+from polarbev.data.synthetic.rig import LIDAR_ROTATION, LIDAR_TRANSLATION, RIG, CameraSpec
+from polarbev.data.synthetic.scene import ScenePlan, plan_scene
+from polarbev.data.synthetic.tables import Tokens, linked, static_tables, visibility_token, write_tables
 
 VERSION = "v1.0-mini"
 ANNOTATION_RADIUS = 75.0

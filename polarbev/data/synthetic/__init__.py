@@ -1,0 +1,17 @@
+"""The synthetic nuScenes-format dataset generator: scene plans (:mod:`.scene`), the six-camera rig
+(:mod:`.rig`), the z-buffered renderer (:mod:`.render`, :mod:`.ground`, :mod:`.shapes`), the lidar
+stand-in (:mod:`.lidar`) and the devkit tables (:mod:`.tables`), written by :mod:`.writer`.
+
+Only the ``polarbev synthetic`` command, the demo and tests import it; the reader
+(:class:`polarbev.data.NuScenesBEV`) does not.
+"""
+
+from polarbev.data.synthetic.writer import (
+    VERSION,
+    render_sample,
+    scene_names,
+    visible_fractions,
+    write_synthetic_dataset,
+)
+
+__all__ = ["VERSION", "render_sample", "scene_names", "visible_fractions", "write_synthetic_dataset"]
