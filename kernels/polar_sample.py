@@ -287,11 +287,23 @@ def _polar_sample_bwd_taps_kernel(
     )  # fmt: skip
 
 
-def _prepared(
-    features: torch.Tensor, lidar2img: torch.Tensor, cells: torch.Tensor, heights: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+SampleInputs = tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]
+"""``polar_sample``'s tensors: features (B, N, Hf, Wf, C) channels-last in float32/float16/bfloat16,
+lidar2img (B, N, 4, 4) BEV point -> (u d, v d, d, 1) in input pixels, cells (P, 2) metres,
+heights (B, P) metres, camera_weights (B, P, N) or None."""
+
+
+def _prepared(inputs: SampleInputs) -> SampleInputs:
     """The kernels' tensor inputs: contiguous, lidar2img and cells in float32."""
-    return features.contiguous(), lidar2img.float().contiguous(), cells.float().contiguous(), heights.contiguous()
+    features, lidar2img, cells, heights, camera_weights = inputs
+    weights = None if camera_weights is None else camera_weights.contiguous()
+    return (
+        features.contiguous(),
+        lidar2img.float().contiguous(),
+        cells.float().contiguous(),
+        heights.contiguous(),
+        weights,
+    )
 
 
 def _geometry(features: torch.Tensor, image_size: tuple[int, int]) -> tuple[float, float, float, float]:
@@ -308,24 +320,12 @@ def _grid(points: int, batch: int):
 
 
 def polar_sample_forward(
-    features: torch.Tensor,
-    lidar2img: torch.Tensor,
-    cells: torch.Tensor,
-    heights: torch.Tensor,
-    camera_weights: torch.Tensor | None,
-    image_size: tuple[int, int],
-    *,
-    min_depth: float,
-    poison: bool = False,
+    inputs: SampleInputs, image_size: tuple[int, int], *, min_depth: float, poison: bool = False
 ) -> torch.Tensor:
     """Fused forward of ``polar_sample`` (arguments checked by the caller).
 
     Args:
-        features: (B, N, Hf, Wf, C) channels-last, float32/float16/bfloat16.
-        lidar2img: (B, N, 4, 4) BEV point -> (u d, v d, d, 1) in input pixels.
-        cells: (P, 2) cell (x, y) metres.
-        heights: (B, P) cell z metres.
-        camera_weights: (B, P, N) or None.
+        inputs: (features, lidar2img, cells, heights, camera_weights or None), see :data:`SampleInputs`.
         image_size: (H, W) input pixels.
         min_depth: points at depth <= this (metres) are invisible.
         poison: NaN-fill the output before the kernel writes it.
@@ -333,26 +333,22 @@ def polar_sample_forward(
     Returns:
         (B, P, C) in the dtype of ``features``.
     """
-    features, lidar2img, cells, heights = _prepared(features, lidar2img, cells, heights)
+    inputs = _prepared(inputs)
+    features, cells = inputs[0], inputs[2]
     batch, cameras, feat_h, feat_w, channels = features.shape
     points = cells.shape[0]
     out = new_output((batch, points, channels), features.dtype, features.device, poison)
     if out.numel() > 0:
-        weights = None if camera_weights is None else camera_weights.contiguous()
         _polar_sample_fwd_kernel[_grid(points, batch)](
-            features, lidar2img, cells, heights, weights, out, points, cameras, feat_h, feat_w, channels,
-            *_geometry(features, image_size), MIN_DEPTH=min_depth, BLOCK_C=triton.next_power_of_2(channels),
+            *inputs, out, points, cameras, feat_h, feat_w, channels, *_geometry(features, image_size),
+            MIN_DEPTH=min_depth, BLOCK_C=triton.next_power_of_2(channels),
         )  # fmt: skip
     return out
 
 
 def polar_sample_backward(
     grad_out: torch.Tensor,
-    features: torch.Tensor,
-    lidar2img: torch.Tensor,
-    cells: torch.Tensor,
-    heights: torch.Tensor,
-    camera_weights: torch.Tensor | None,
+    inputs: SampleInputs,
     image_size: tuple[int, int],
     *,
     min_depth: float,
@@ -371,29 +367,29 @@ def polar_sample_backward(
         grad_features (B, N, Hf, Wf, C), grad_heights (B, P), grad_camera_weights (B, P, N) or None,
         each in the dtype of its input.
     """
-    features, lidar2img, cells, heights = _prepared(features, lidar2img, cells, heights)
-    weights = None if camera_weights is None else camera_weights.contiguous()
+    inputs = _prepared(inputs)
+    features, _, cells, heights, weights = inputs
     batch, cameras, feat_h, feat_w, channels = features.shape
     points = cells.shape[0]
     device = features.device
     grad_z = new_output(tuple(heights.shape), heights.dtype, device, poison)
     grad_w = None if weights is None else new_output(tuple(weights.shape), weights.dtype, device, poison)
     grid = _grid(points, batch)
-    inputs = (grad_out.contiguous(), features, lidar2img, cells, heights, weights)
+    tensors = (grad_out.contiguous(), *inputs)
     sizes = (points, cameras, feat_h, feat_w, channels)
     geometry = _geometry(features, image_size)
     constexprs = {"MIN_DEPTH": min_depth, "BLOCK_C": triton.next_power_of_2(channels)}
     if not deterministic:
         grad_feat = torch.zeros(features.shape, dtype=torch.float32, device=device)
         if grad_z.numel() > 0:
-            _polar_sample_bwd_kernel[grid](*inputs, grad_feat, grad_z, grad_w, *sizes, *geometry, **constexprs)
+            _polar_sample_bwd_kernel[grid](*tensors, grad_feat, grad_z, grad_w, *sizes, *geometry, **constexprs)
         return grad_feat.to(features.dtype), grad_z, grad_w
     num_pixels = batch * cameras * feat_h * feat_w
     keys = new_output((batch, cameras, points, 4), torch.int32, device, poison=False)
     tap_w = new_output((batch, cameras, points, 4), torch.float32, device, poison)
     if grad_z.numel() > 0:
         _polar_sample_bwd_taps_kernel[grid](
-            *inputs, grad_z, grad_w, keys, tap_w, *sizes, num_pixels, *geometry, **constexprs
+            *tensors, grad_z, grad_w, keys, tap_w, *sizes, num_pixels, *geometry, **constexprs
         )  # fmt: skip
     entries = torch.arange(keys.numel(), device=device)
     rows = (entries // (cameras * points * 4)) * points + (entries // 4) % points

@@ -8,6 +8,7 @@ Shapes: ``B`` batch, ``X``/``Y`` BEV grid cells (tensors indexed ``[..., x, y]``
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -71,10 +72,12 @@ def topk_cross_entropy(
     ).flatten(1)
     valid = (target != IGNORE_INDEX).flatten(1)
     num_valid = valid.sum(dim=1)
-    k = torch.clamp((num_valid * top_k_ratio).floor().long(), min=1)
+    # The largest k_b any sample can have, known from the shape: no device sync to read k.max().
+    k_bound = max(1, math.floor(top_k_ratio * pixel_loss.shape[1]))
+    k = torch.clamp((num_valid * top_k_ratio).floor().long(), min=1, max=k_bound)
     # Valid losses are >= 0, so ranking the ignored pixels at -1 puts them after every valid one.
     ranked = torch.where(valid, pixel_loss, torch.full_like(pixel_loss, -1.0))
-    hardest, _ = torch.topk(ranked, int(k.max()), dim=1)
+    hardest, _ = torch.topk(ranked, k_bound, dim=1)
     keep = torch.arange(hardest.shape[1], device=hardest.device) < k[:, None]
     per_sample = (hardest * keep).sum(dim=1) / k
     has_valid = num_valid > 0

@@ -203,8 +203,10 @@ else:
         torch.library.opcheck(torch.ops.polarbev.polar_sample, args)
         grad_out = torch.randn(1, 13, 6)
         for deterministic in (False, True):
-            detached = [a.detach() if isinstance(a, torch.Tensor) else a for a in args]
-            torch.library.opcheck(torch.ops.polarbev.polar_sample_backward, (grad_out, *detached, deterministic))
+            tensors = [a.detach() for a in args[:5]]
+            torch.library.opcheck(
+                torch.ops.polarbev.polar_sample_backward, (grad_out, tensors, list(case.image_size), deterministic)
+            )
         polar, indices = polar_to_cartesian_case(1, 3, (6, 4), (5, 4))
         torch.library.opcheck(torch.ops.polarbev.polar_to_cartesian, (polar.requires_grad_(), indices))
         backward_args = (torch.randn(1, 3, 5, 4), indices, [1, 3, 6, 4], torch.float32)

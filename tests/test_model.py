@@ -12,6 +12,7 @@ from polarbev import config as cfg
 from polarbev.geometry import ring_rig_lidar2img
 from polarbev.model.ring_layers import ring_resize
 from polarbev.model.summary import format_breakdown, parameter_breakdown
+from polarbev.model.validation import check_inputs
 
 
 def meta_model(config: cfg.PolarBEVConfig) -> PolarBEV:
@@ -117,11 +118,31 @@ def test_bad_shapes_are_rejected_with_the_expected_shape(tiny_model, images, lid
         tiny_model(images, lidar2img)
 
 
-def test_non_finite_calibration_is_rejected(tiny_model):
+def nan_calibration() -> torch.Tensor:
+    """A (1, 6, 4, 4) ring-rig calibration with one NaN entry, in camera 4."""
     lidar2img = ring_rig_lidar2img(6, (64, 128)).unsqueeze(0).clone()
     lidar2img[0, 4, 1, 2] = float("nan")
-    with pytest.raises(ValueError, match=r"non-finite entries at \(batch, camera\) \[\[0, 4\]\]"):
-        tiny_model(torch.zeros(1, 6, 3, 64, 128), lidar2img)
+    return lidar2img
+
+
+def test_non_finite_calibration_is_rejected_under_debug_checks(tiny_model, monkeypatch):
+    monkeypatch.setenv("POLARBEV_DEBUG", "1")
+    with pytest.raises(ValueError, match=r"lidar2img has non-finite entries at \(batch, camera\) \[\[0, 4\]\]"):
+        tiny_model(torch.zeros(1, 6, 3, 64, 128), nan_calibration())
+
+
+def test_calibration_values_are_not_read_without_debug_checks(monkeypatch):
+    monkeypatch.delenv("POLARBEV_DEBUG", raising=False)
+    read = []
+    isfinite = torch.isfinite
+
+    def recording_isfinite(tensor: torch.Tensor) -> torch.Tensor:
+        read.append(tensor)
+        return isfinite(tensor)
+
+    monkeypatch.setattr(torch, "isfinite", recording_isfinite)
+    check_inputs(torch.zeros(1, 6, 3, 64, 128), nan_calibration(), cfg.tiny())  # the NaN passes unseen
+    assert read == [], "check_inputs read tensor values (a device sync) without POLARBEV_DEBUG=1"
 
 
 def test_pretrained_weights_load_from_a_local_file(tmp_path, caplog):

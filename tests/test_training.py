@@ -1,5 +1,6 @@
 """Training on a freshly generated synthetic dataset: learning, exact resume, DDP on gloo."""
 
+import itertools
 import json
 import math
 import os
@@ -11,9 +12,13 @@ from pathlib import Path
 import pytest
 import torch
 
+import polarbev
 from polarbev import PolarBEV
+from polarbev.losses import PolarBEVLoss
 from polarbev.training import TrainConfig, Trainer, build_model_config, load_checkpoint, load_model, train
+from polarbev.training.distributed import init_distributed
 from polarbev.training.evaluation import evaluate, evaluation_label_sets
+from polarbev.training.loop import training_batches
 from polarbev.training.metrics_log import MetricsLog
 
 pytestmark = pytest.mark.slow
@@ -171,3 +176,66 @@ def test_mixed_precision_steps_stay_finite(dataroot, tmp_path, precision):
     assert all(math.isfinite(value) for value in losses.values())
     state = load_checkpoint(result["checkpoint"])
     assert (state["scaler"] != {}) == (precision == "fp16"), "only fp16 scales the loss"
+
+
+def poison_loss_at_call(monkeypatch, at_call: int) -> None:
+    """Make the criterion's loss, and its "total" and "offset" parts, NaN at its ``at_call``-th call."""
+    forward = PolarBEVLoss.forward
+    calls = itertools.count(1)
+
+    def poisoned(self, outputs, targets):
+        loss, parts = forward(self, outputs, targets)
+        if next(calls) == at_call:
+            nan = torch.tensor(float("nan"))
+            loss = loss * nan
+            parts = {**parts, "total": parts["total"] * nan, "offset": parts["offset"] * nan}
+        return loss, parts
+
+    monkeypatch.setattr(PolarBEVLoss, "forward", poisoned)
+
+
+@pytest.mark.parametrize(
+    ("changes", "saved_step"),
+    [(dict(steps=4, log_every=2), None), (dict(steps=6, log_every=6, checkpoint_every=2), 2)],
+    ids=["read-at-log", "read-before-checkpoint"],
+)
+def test_a_non_finite_loss_stops_training_and_is_never_saved(dataroot, tmp_path, monkeypatch, changes, saved_step):
+    poison_loss_at_call(monkeypatch, 4)
+    run = tmp_path / "nan"
+    with pytest.raises(FloatingPointError, match=r"non-finite loss \(total, offset\) at one of steps 3-4"):
+        train(tiny_config(dataroot, run, **changes))
+    assert 4 not in losses_by_step(run)
+    checkpoint = run / "last.pt"
+    assert (load_checkpoint(checkpoint)["step"] if checkpoint.exists() else None) == saved_step
+
+
+def count_host_reads(monkeypatch, folders: tuple[str, ...]) -> list[str]:
+    """Record ``file:line`` of every tensor value read (a device sync on an accelerator) made by code
+    in these polarbev sub-packages."""
+    root = Path(polarbev.__file__).parent
+    prefixes = tuple(str(root / folder) for folder in folders)
+    reads: list[str] = []
+    for name in ("item", "tolist", "__bool__", "__float__", "__int__"):
+        original = getattr(torch.Tensor, name)
+
+        def counted(tensor, *args, _original=original, **kwargs):
+            caller = sys._getframe(1)
+            if caller.f_code.co_filename.startswith(prefixes):
+                reads.append(f"{caller.f_code.co_filename}:{caller.f_lineno}")
+            return _original(tensor, *args, **kwargs)
+
+        monkeypatch.setattr(torch.Tensor, name, counted)
+    return reads
+
+
+def test_the_loop_and_model_read_the_device_once_per_log_interval(dataroot, tmp_path, monkeypatch):
+    steps = 3
+    trainer = Trainer(tiny_config(dataroot, tmp_path / "reads", steps=steps), init_distributed("cpu"))
+    batches = list(itertools.islice(training_batches(trainer.loader, trainer.sampler, trainer.position), steps))
+    reads = count_host_reads(monkeypatch, ("training", "model"))
+    for batch in batches:
+        trainer.optimiser_step(iter([batch]))
+    logged = trainer.pending.read()
+    assert len(reads) == 1, f"{steps} steps and one log read the device {len(reads)} times: {reads}"
+    assert set(logged) >= {"total", "segmentation", "centerness", "offset", "grad_norm"}
+    assert all(math.isfinite(value) for value in logged.values())

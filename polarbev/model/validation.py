@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import torch
 
+from polarbev import runtime
 from polarbev.config import PolarBEVConfig
 
 
@@ -15,9 +16,11 @@ def _is_tracing() -> bool:
 def check_inputs(images: torch.Tensor, lidar2img: torch.Tensor, config: PolarBEVConfig) -> None:
     """Validate ``images`` (B, N, 3, H, W) and ``lidar2img`` (B, N, 4, 4) against ``config``.
 
-    Raises ``ValueError`` naming the tensor, the expected and the actual shape; non-finite
-    calibration is rejected too (skipped while tracing and on the meta device, where values are
-    symbolic).
+    Raises ``ValueError`` naming the tensor, the expected and the actual shape. These checks read
+    only shapes and dtypes, so they cost no device sync and always run. With ``POLARBEV_DEBUG=1``
+    (:func:`polarbev.runtime.debug_checks`) non-finite calibration is rejected too, naming the
+    (batch, camera) pairs; that reads values (a device sync), so it is off by default, and skipped
+    while tracing and on the meta device, where values are symbolic.
     """
     height, width = config.image.height, config.image.width
     if not isinstance(images, torch.Tensor) or images.dim() != 5 or images.shape[2] != 3:
@@ -44,6 +47,15 @@ def check_inputs(images: torch.Tensor, lidar2img: torch.Tensor, config: PolarBEV
         )
     if not images.is_floating_point() or not lidar2img.is_floating_point():
         raise ValueError(f"images and lidar2img must be floating point, got {images.dtype} and {lidar2img.dtype}")
-    if lidar2img.device.type != "meta" and not _is_tracing() and not bool(torch.isfinite(lidar2img).all()):
+    if runtime.debug_checks() and lidar2img.device.type != "meta" and not _is_tracing():
+        _check_finite_calibration(lidar2img)
+
+
+def _check_finite_calibration(lidar2img: torch.Tensor) -> None:
+    """Raise ``ValueError`` naming the (batch, camera) pairs of ``lidar2img`` (B, N, 4, 4) with a non-finite entry.
+
+    Reads the tensor's values: one device sync (two when it raises).
+    """
+    if not bool(torch.isfinite(lidar2img).all()):
         bad = (~torch.isfinite(lidar2img)).flatten(2).any(-1).nonzero().tolist()
         raise ValueError(f"lidar2img has non-finite entries at (batch, camera) {bad}; check the calibration")

@@ -15,13 +15,11 @@ from collections.abc import Sequence
 from types import ModuleType
 
 import torch
+from torch import Tensor
 
 from polarbev import runtime
-from polarbev.reference.polar_sample import MIN_DEPTH, check_polar_sample_inputs
+from polarbev.reference.polar_sample import MIN_DEPTH, Inputs, check_polar_sample_inputs
 from polarbev.reference.polar_sample import polar_sample as reference_polar_sample
-
-Inputs = tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]
-"""(features, lidar2img, cells, heights, camera_weights or None), as in :func:`polar_sample`."""
 
 
 def _kernels() -> ModuleType:
@@ -31,14 +29,9 @@ def _kernels() -> ModuleType:
 
 
 def polar_sample(
-    features: torch.Tensor,
-    lidar2img: torch.Tensor,
-    cells: torch.Tensor,
-    heights: torch.Tensor,
-    camera_weights: torch.Tensor | None = None,
-    *,
+    features: Tensor, lidar2img: Tensor, cells: Tensor, heights: Tensor, camera_weights: Tensor | None = None, *,
     image_size: tuple[int, int],
-) -> torch.Tensor:
+) -> Tensor:  # fmt: skip
     """Sample every camera's features at the projection of every cell and sum over cameras: (B, P, C).
 
     Arguments and result as :func:`polarbev.reference.polar_sample`; the backend in effect
@@ -54,56 +47,46 @@ def polar_sample(
 
 @torch.library.custom_op("polarbev::polar_sample", mutates_args=())
 def _polar_sample_op(
-    features: torch.Tensor,
-    lidar2img: torch.Tensor,
-    cells: torch.Tensor,
-    heights: torch.Tensor,
-    camera_weights: torch.Tensor | None,
+    features: Tensor, lidar2img: Tensor, cells: Tensor, heights: Tensor, camera_weights: Tensor | None,
     image_size: Sequence[int],
-) -> torch.Tensor:
+) -> Tensor:  # fmt: skip
     inputs = (features, lidar2img, cells, heights, camera_weights)
-    size = check_polar_sample_inputs(*inputs, image_size)
+    size = check_polar_sample_inputs(inputs, image_size)
     if runtime.kernels_run_on(features):
-        return _kernels().polar_sample_forward(*inputs, size, min_depth=MIN_DEPTH, poison=runtime.poison_outputs())
+        return _kernels().polar_sample_forward(inputs, size, min_depth=MIN_DEPTH, poison=runtime.poison_outputs())
     return reference_polar_sample(*inputs, image_size=size)
 
 
 @_polar_sample_op.register_fake
 def _(features, lidar2img, cells, heights, camera_weights, image_size):
-    check_polar_sample_inputs(features, lidar2img, cells, heights, camera_weights, image_size)
+    check_polar_sample_inputs((features, lidar2img, cells, heights, camera_weights), image_size)
     return features.new_empty((features.shape[0], cells.shape[0], features.shape[4]))
 
 
 @torch.library.custom_op("polarbev::polar_sample_backward", mutates_args=())
 def _polar_sample_backward_op(
-    grad_out: torch.Tensor,
-    features: torch.Tensor,
-    lidar2img: torch.Tensor,
-    cells: torch.Tensor,
-    heights: torch.Tensor,
-    camera_weights: torch.Tensor | None,
-    image_size: Sequence[int],
-    deterministic: bool,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Gradients to (features, heights, camera_weights or an empty tensor when there are none)."""
-    inputs = (features, lidar2img, cells, heights, camera_weights)
-    size = check_polar_sample_inputs(*inputs, image_size)
-    if runtime.kernels_run_on(features):
+    grad_out: Tensor, inputs: list[Tensor | None], image_size: Sequence[int], deterministic: bool
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Gradients to (features, heights, camera_weights or an empty tensor when there are none);
+    ``inputs`` are ``polar_sample``'s tensors in order."""
+    inputs = tuple(inputs)
+    size = check_polar_sample_inputs(inputs, image_size)
+    if runtime.kernels_run_on(inputs[0]):
         grad_f, grad_z, grad_w = _kernels().polar_sample_backward(
-            grad_out, *inputs, size, min_depth=MIN_DEPTH, deterministic=deterministic, poison=runtime.poison_outputs()
+            grad_out, inputs, size, min_depth=MIN_DEPTH, deterministic=deterministic, poison=runtime.poison_outputs()
         )
     else:
         grad_f, grad_z, grad_w = _reference_gradients(grad_out, inputs, size)
-    return grad_f, grad_z, features.new_empty((0,)) if grad_w is None else grad_w
+    return grad_f, grad_z, inputs[0].new_empty((0,)) if grad_w is None else grad_w
 
 
 def _reference_gradients(
-    grad_out: torch.Tensor, inputs: Inputs, image_size: tuple[int, int]
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    grad_out: Tensor, inputs: Inputs, image_size: tuple[int, int]
+) -> tuple[Tensor, Tensor, Tensor | None]:
     """(grad_features, grad_heights, grad_camera_weights or None) of the reference, by ``torch.func.vjp``."""
     features, lidar2img, cells, heights, camera_weights = inputs
 
-    def forward(f: torch.Tensor, z: torch.Tensor, *w: torch.Tensor) -> torch.Tensor:
+    def forward(f: Tensor, z: Tensor, *w: Tensor) -> Tensor:
         return reference_polar_sample(f, lidar2img, cells, z, *w, image_size=image_size)
 
     if camera_weights is None:
@@ -112,7 +95,8 @@ def _reference_gradients(
 
 
 @_polar_sample_backward_op.register_fake
-def _(grad_out, features, lidar2img, cells, heights, camera_weights, image_size, deterministic):
+def _(grad_out, inputs, image_size, deterministic):
+    features, _, _, heights, camera_weights = inputs
     grad_w = features.new_empty((0,)) if camera_weights is None else torch.empty_like(camera_weights)
     return torch.empty_like(features), torch.empty_like(heights), grad_w
 
@@ -124,11 +108,11 @@ def _setup_context(ctx, inputs, output) -> None:
 
 
 def _backward(ctx, grad_out):
-    features, lidar2img, cells, heights, camera_weights = ctx.saved_tensors
+    inputs = list(ctx.saved_tensors)
     grad_f, grad_z, grad_w = torch.ops.polarbev.polar_sample_backward(
-        grad_out, features, lidar2img, cells, heights, camera_weights, ctx.image_size, runtime.deterministic()
+        grad_out, inputs, ctx.image_size, runtime.deterministic()
     )
-    return grad_f, None, None, grad_z, None if camera_weights is None else grad_w, None
+    return grad_f, None, None, grad_z, None if inputs[4] is None else grad_w, None
 
 
 _polar_sample_op.register_autograd(_backward, setup_context=_setup_context)

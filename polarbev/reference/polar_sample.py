@@ -16,19 +16,17 @@ MIN_DEPTH = 1e-5
 """Points at depth <= MIN_DEPTH (metres along the optical axis) are invisible."""
 
 
-def check_polar_sample_inputs(
-    features: torch.Tensor,
-    lidar2img: torch.Tensor,
-    cells: torch.Tensor,
-    heights: torch.Tensor,
-    camera_weights: torch.Tensor | None,
-    image_size: object,
-) -> tuple[int, int]:
+Inputs = tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]
+"""``polar_sample``'s tensors in order: (features, lidar2img, cells, heights, camera_weights or None)."""
+
+
+def check_polar_sample_inputs(inputs: Inputs, image_size: object) -> tuple[int, int]:
     """The one argument check of ``polar_sample`` (reference, kernels and fake implementation).
 
     Raises ``ValueError`` naming the argument, the expected shape and the one received; returns
     ``image_size`` as ``(H, W)`` integers.
     """
+    features, lidar2img, cells, heights, camera_weights = inputs
     op = "polar_sample"
     batch, cameras, _, _, _ = expect_shape(
         op, "features", features, [("B", None), ("N", None), ("Hf", None), ("Wf", None), ("C", None)]
@@ -104,7 +102,7 @@ def polar_sample(
     Raises:
         ValueError: an argument of the wrong shape, dtype or device (:func:`check_polar_sample_inputs`).
     """
-    height, width = check_polar_sample_inputs(features, lidar2img, cells, heights, camera_weights, image_size)
+    height, width = check_polar_sample_inputs((features, lidar2img, cells, heights, camera_weights), image_size)
     batch, cameras, feat_h, feat_w, channels = features.shape
     compute_dtype = torch.promote_types(features.dtype, torch.float32)
     u, v, depth = project_points(lidar2img.to(compute_dtype), cells, heights.to(compute_dtype))

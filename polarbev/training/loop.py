@@ -64,17 +64,84 @@ class Position:
 
 @dataclass
 class Throughput:
-    """Samples per second over the recent steps (exponential average)."""
+    """Samples per second: an exponential average over the intervals between :meth:`update` calls.
 
+    Call it right after a host read of the device's values: the read waits for the queued work,
+    so each interval is timed by the device's progress, not by how fast the host queues steps.
+    """
+
+    samples_per_step: int
+    step: int
     rate: float = 0.0
     last: float = field(default_factory=time.monotonic)
 
-    def update(self, samples: int) -> float:
+    def update(self, step: int) -> float:
+        """The average rate (samples/s) once the steps since the last update, up to ``step``, are done."""
         now = time.monotonic()
-        current = samples / max(now - self.last, 1e-9)
+        current = (step - self.step) * self.samples_per_step / max(now - self.last, 1e-9)
         self.rate = current if self.rate == 0 else 0.9 * self.rate + 0.1 * current
-        self.last = now
+        self.last, self.step = now, step
         return self.rate
+
+
+class PendingMetrics:
+    """Loss parts and gradient norms left on the device between host reads (one device sync per read).
+
+    :meth:`record` reads nothing: it keeps the step's values, a (P + 1,) float32 tensor (the P loss
+    parts, then the gradient norm), and ORs the step's non-finite loss parts into a (P,) mask, so a
+    NaN or inf at any step of the interval is caught, not only at the step that is read.
+    """
+
+    def __init__(self, distributed: bool) -> None:
+        self.distributed = distributed
+        self.names: tuple[str, ...] = ()
+        self.latest: torch.Tensor | None = None
+        self.nonfinite: torch.Tensor | None = None
+        self.first_step = self.last_step = 0
+
+    def record(self, step: int, parts: dict[str, torch.Tensor], grad_norm: torch.Tensor) -> None:
+        """Keep optimiser step ``step``'s 0-dim loss ``parts`` and ``grad_norm``, on the device."""
+        values = torch.stack([*parts.values(), grad_norm]).float()
+        nonfinite = ~torch.isfinite(values[:-1])
+        if self.latest is None:
+            self.names, self.first_step, self.nonfinite = tuple(parts), step, nonfinite
+        else:
+            self.nonfinite |= nonfinite
+        self.latest, self.last_step = values, step
+
+    def read(self) -> dict[str, float]:
+        """The last recorded step's loss parts and ``grad_norm`` on the host, and a new interval.
+
+        One device-to-host copy; under DDP the non-finite mask is max-reduced over the ranks first,
+        so that all of them stop together. Empty (no sync) when no step was recorded since the last read.
+
+        Raises:
+            FloatingPointError: a loss part was non-finite at some step since the last read.
+        """
+        if self.latest is None:
+            return {}
+        flags = self.nonfinite.float()
+        if self.distributed:
+            torch.distributed.all_reduce(flags, op=torch.distributed.ReduceOp.MAX)
+        host = torch.cat([self.latest, flags]).tolist()
+        values = dict(zip((*self.names, "grad_norm"), host[: len(self.names) + 1], strict=True))
+        bad = [name for name, flag in zip(self.names, host[len(self.names) + 1 :], strict=True) if flag]
+        self.latest = self.nonfinite = None
+        if bad:
+            raise self._non_finite_error(bad, values)
+        return values
+
+    def _non_finite_error(self, bad: list[str], values: dict[str, float]) -> FloatingPointError:
+        """The error naming the non-finite loss parts ``bad``, the interval's steps and the last step's ``values``."""
+        if self.first_step == self.last_step:
+            steps = f"step {self.last_step}"
+        else:
+            steps = f"one of steps {self.first_step}-{self.last_step}"
+        return FloatingPointError(
+            f"non-finite loss ({', '.join(bad)}) at {steps}; losses are read from the device every log_every "
+            "steps and before validation and checkpoints (log every step to find the exact one); last step: "
+            + ", ".join(f"{name}={value:.4g}" for name, value in values.items())
+        )
 
 
 def training_batches(
@@ -128,6 +195,7 @@ class Trainer:
         self.scaler = torch.amp.GradScaler(self.device.type, enabled=cfg.precision == "fp16")
         self.accumulate = cfg.accumulation_steps(context.world_size)
         self.position = Position()
+        self.pending = PendingMetrics(context.distributed)
         self.log = MetricsLog(self.output_dir / "metrics.jsonl")
         self.last_validation: dict[str, dict[str, float]] = {}
         if resume_state:
@@ -162,7 +230,13 @@ class Trainer:
         LOGGER.info("resumed from step %d", self.position.step)
 
     def save(self) -> Path | None:
-        """Write ``last.pt`` (rank 0 only; every rank must call, for the state gathering)."""
+        """Write ``last.pt`` (rank 0 only; every rank must call, for the state gathering).
+
+        Raises:
+            FloatingPointError: a loss since the last read was non-finite; nothing is written, so
+                ``last.pt`` stays the last model trained on finite losses.
+        """
+        self.pending.read()
         position = [self.position.epoch, self.position.sample]
         rng = capture_rng_state()
         positions, rngs = [position], [rng]
@@ -192,10 +266,14 @@ class Trainer:
 
     # -- steps -------------------------------------------------------------------------
 
-    def optimiser_step(self, batches: Iterator[dict[str, Any]]) -> dict[str, float]:
-        """Forward/backward ``accumulate`` batches, clip, step; returns the mean loss components."""
+    def optimiser_step(self, batches: Iterator[dict[str, Any]]) -> None:
+        """Forward/backward ``accumulate`` batches, clip, step, with no host sync.
+
+        The loss components (means over the micro-batches) and the gradient norm go to
+        :attr:`pending`, still on the device; :meth:`PendingMetrics.read` checks and reads them.
+        """
         self.optimizer.zero_grad(set_to_none=True)
-        sums: dict[str, float] = {}
+        means: dict[str, torch.Tensor] = {}
         for micro in range(self.accumulate):
             batch = move_batch(next(batches), self.device)
             last = micro == self.accumulate - 1
@@ -204,32 +282,33 @@ class Trainer:
                 with autocast(self.device, self.cfg.precision):
                     outputs = self.wrapped(batch["images"], batch["lidar2img"])
                 loss, parts = self.criterion(outputs, batch["targets"]["train"])
-                if not torch.isfinite(loss):
-                    raise FloatingPointError(
-                        f"non-finite loss at step {self.position.step + 1}: "
-                        + ", ".join(f"{k}={v.item():.4g}" for k, v in parts.items())
-                    )
                 self.scaler.scale(loss / self.accumulate).backward()
             for name, value in parts.items():
-                sums[name] = sums.get(name, 0.0) + value.item() / self.accumulate
+                means[name] = means.get(name, 0.0) + value / self.accumulate
         self.scaler.unscale_(self.optimizer)
         grad_norm = torch.nn.utils.clip_grad_norm_(self.parameters, self.cfg.grad_clip)
         self.scaler.step(self.optimizer)
         self.scaler.update()
         self.scheduler.step()
         self.position.step += 1
-        sums["grad_norm"] = float(grad_norm)
-        sums["lr"] = self.scheduler.get_last_lr()[0]
-        return sums
+        self.pending.record(self.position.step, means, grad_norm)
 
     def validate(self) -> dict[str, dict[str, float]]:
+        """Score the model on the validation split, once the pending losses are read and found finite."""
+        self.pending.read()
         batches = evaluation_batches(self.val_set, self.context, self.cfg.batch_size, self.cfg.num_workers)
         self.last_validation = evaluate(self.model, batches, self.label_sets, self.device, self.cfg.precision)
         return self.last_validation
 
     def run(self) -> dict[str, Any]:
+        """Train up to ``cfg.steps``, logging, validating and saving on their intervals; see :func:`train`.
+
+        Steps queue their work without waiting for the device: losses and gradient norms are read
+        (and checked for NaN/inf) every ``log_every`` steps, before validation and checkpoints,
+        and at the end, so a non-finite loss stops the run with ``FloatingPointError`` within
+        ``log_every`` steps and is never saved.
+        """
         cfg = self.cfg
-        samples_per_step = cfg.batch_size * self.accumulate * self.context.world_size
         batches = training_batches(self.loader, self.sampler, self.position)
         progress = tqdm(
             total=cfg.steps,
@@ -237,7 +316,7 @@ class Trainer:
             desc="train",
             disable=not (cfg.progress and self.context.is_main),
         )
-        throughput = Throughput()
+        throughput = Throughput(cfg.batch_size * self.accumulate * self.context.world_size, self.position.step)
         started = time.monotonic()
         stopped = "finished"
         try:
@@ -245,13 +324,11 @@ class Trainer:
                 if cfg.max_minutes is not None and time.monotonic() - started > 60 * cfg.max_minutes:
                     stopped = "time limit"
                     break
-                parts = self.optimiser_step(batches)
-                rate = throughput.update(samples_per_step)
+                self.optimiser_step(batches)
                 step = self.position.step
                 progress.update(1)
-                progress.set_postfix(loss=f"{parts['total']:.3f}", samples_per_s=f"{rate:.1f}")
                 if step % cfg.log_every == 0 or step == cfg.steps:
-                    self._log({"step": step, "samples_per_s": rate, "elapsed_s": time.monotonic() - started, **parts})
+                    self._log_training(progress, throughput, started)
                 if step % cfg.val_every == 0 or step == cfg.steps:
                     self._log({"step": step, **_flatten(self.validate())})
                 if step % cfg.checkpoint_every == 0:
@@ -276,6 +353,20 @@ class Trainer:
             "log": str(self.log.path),
             "plot": str(plot) if plot else None,
         }
+
+    def _log_training(self, progress: tqdm, throughput: Throughput, started: float) -> None:
+        """Read the pending losses (one device sync) and log the current step's row.
+
+        The row holds this step's loss parts (means over its micro-batches, as the criterion
+        weighs them), ``grad_norm`` (before clipping) and ``lr``, not means over the log interval;
+        ``samples_per_s`` averages over the recent intervals, ``elapsed_s`` is the run's wall time.
+        """
+        parts = self.pending.read()
+        rate = throughput.update(self.position.step)
+        progress.set_postfix(loss=f"{parts['total']:.3f}", samples_per_s=f"{rate:.1f}")
+        elapsed = time.monotonic() - started
+        lr = self.scheduler.get_last_lr()[0]
+        self._log({"step": self.position.step, "samples_per_s": rate, "elapsed_s": elapsed, **parts, "lr": lr})
 
     def _log(self, row: dict[str, Any]) -> None:
         if self.context.is_main:
