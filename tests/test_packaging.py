@@ -43,7 +43,6 @@ def test_only_the_runtime_reads_polarbev_environment_variables():
         path.relative_to(ROOT).as_posix()
         for folder in ("polarbev", "kernels")
         for path in (ROOT / folder).rglob("*.py")
-        if "POLARBEV_" in path.read_text()
-        and re.search(r"os\.environ|getenv", path.read_text())
+        if "POLARBEV_" in path.read_text() and re.search(r"os\.environ|getenv", path.read_text())
     }
     assert readers <= {"polarbev/runtime.py"}, readers
