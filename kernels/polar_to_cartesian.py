@@ -8,7 +8,7 @@ so the taps of a cell are computed once and reused for all its maps.
 
 - Forward: gathers, one writer per output element.
 - Backward: float32 atomic adds into the polar gradient (``_polar_to_cartesian_bwd_kernel``), or,
-  in deterministic mode, the taps are written out (``_polar_to_cartesian_taps_kernel``) and
+  in deterministic mode, the taps are written out (``_polar_to_cartesian_bwd_taps_kernel``) and
   :mod:`polarbev.kernels.segment_gather` sums them in a fixed order.
 """
 
@@ -96,7 +96,7 @@ def _polar_to_cartesian_bwd_kernel(
 
 
 @triton.jit
-def _polar_to_cartesian_taps_kernel(idx_ptr, keys_ptr, weights_ptr, S, A, R, r_top, BLOCK_S: tl.constexpr):
+def _polar_to_cartesian_bwd_taps_kernel(idx_ptr, keys_ptr, weights_ptr, S, A, R, r_top, BLOCK_S: tl.constexpr):
     """keys[s, t], weights[s, t]: the four taps of every output cell, for the deterministic backward."""
     offs_s = tl.program_id(0) * BLOCK_S + tl.arange(0, BLOCK_S)
     smask = offs_s < S
@@ -183,7 +183,7 @@ def polar_to_cartesian_backward(
     keys = new_output((cells, 4), torch.int32, device, poison=False)
     weights = new_output((cells, 4), torch.float32, device, poison)
     block_s = 256
-    _polar_to_cartesian_taps_kernel[(triton.cdiv(cells, block_s),)](
+    _polar_to_cartesian_bwd_taps_kernel[(triton.cdiv(cells, block_s),)](
         indices, keys, weights, cells, num_angular, num_radial, r_top, block_s
     )
     rows = torch.arange(cells * 4, device=device) // 4
