@@ -133,8 +133,8 @@ def use_kernels(tensor: torch.Tensor) -> bool:
         that is not floating point goes to the reference, whose argument check names it).
     """
     name = backend()
-    if name == "reference":
-        return False
+    if name == "reference" or not isinstance(tensor, torch.Tensor):
+        return False  # the reference's argument check names a non-tensor argument
     if name == "auto":
         return tensor.is_cuda and kernels_run_on(tensor)
     if tensor.device.type == "meta" or kernels_run_on(tensor):

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from polarbev import ops, reference
-from polarbev.ops.testing import bad_polar_sample_calls, bad_polar_to_cartesian_calls
+from polarbev.ops.testing import bad_polar_sample_calls, bad_polar_to_cartesian_calls, polar_sample_case
 
 
 def registered_polar_sample(features, lidar2img, cells, heights, camera_weights, *, image_size):
@@ -64,6 +64,14 @@ def test_polar_to_cartesian_names_the_wrong_argument(name, path):
     function = meta(torch.ops.polarbev.polar_to_cartesian) if path == "fake" else RESAMPLE_PATHS[path]
     with pytest.raises(ValueError, match="^" + re.escape(message)):
         call(function)
+
+
+@pytest.mark.parametrize("path", ["reference", "ops"])
+def test_a_non_tensor_argument_is_named(path):
+    """The registered op's schema refuses non-tensors itself; the Python entry points name the argument."""
+    case = polar_sample_case(1, 2, (4, 5), 3, 7, (24, 40))
+    with pytest.raises(ValueError, match=re.escape("polar_sample: features must be a tensor, got list")):
+        SAMPLE_PATHS[path]([[0.0]], *case.args()[1:], image_size=case.image_size)
 
 
 def test_the_silent_broadcast_of_heights_is_an_error():
