@@ -68,9 +68,9 @@ def _polar_sample_backward_op(
     grad_out: Tensor, inputs: list[Tensor | None], image_size: Sequence[int], deterministic: bool
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Gradients to (features, heights, camera_weights or an empty tensor when there are none);
-    ``inputs`` are ``polar_sample``'s tensors in order."""
+    ``inputs`` are ``polar_sample``'s tensors in order, checked by its forward already."""
     inputs = tuple(inputs)
-    size = check_polar_sample_inputs(inputs, image_size)
+    size = (int(image_size[0]), int(image_size[1]))
     if runtime.kernels_run_on(inputs[0]):
         grad_f, grad_z, grad_w = _kernels().polar_sample_backward(
             grad_out, inputs, size, min_depth=MIN_DEPTH, deterministic=deterministic, poison=runtime.poison_outputs()
