@@ -108,6 +108,19 @@ def cache_dir() -> Path:
     return Path(os.environ.get("POLARBEV_CACHE", Path.home() / ".cache" / "polarbev")).expanduser()
 
 
+def available_cpus() -> int:
+    """CPU cores this process may run on (its affinity mask, e.g. a container's or ``taskset``'s share)."""
+    if hasattr(os, "sched_getaffinity"):
+        return max(1, len(os.sched_getaffinity(0)))
+    return os.cpu_count() or 1
+
+
+def default_loader_workers() -> int:
+    """DataLoader worker processes that suit this machine: one core is left to the main process,
+    at most 8 (more rarely pays for one GPU); 0 (load in the main process) on a single core."""
+    return min(8, available_cpus() - 1)
+
+
 def test_seed() -> int | None:
     """``POLARBEV_TEST_SEED`` as an integer (the tests then draw every random input from it), or None."""
     value = os.environ.get("POLARBEV_TEST_SEED")

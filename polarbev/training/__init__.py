@@ -1,9 +1,9 @@
 """Training and evaluation of PolarBEV: the loop, checkpoints, distributed set-up, commands."""
 
-from polarbev.training.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from polarbev.training.checkpoint import CheckpointError, load_checkpoint, load_model, save_checkpoint
 from polarbev.training.config import TrainConfig
 from polarbev.training.evaluation import evaluate, evaluation_label_sets, format_results
-from polarbev.training.loop import Trainer, build_model_config, load_model, train
+from polarbev.training.loop import Trainer, build_model_config, train
 
 __all__ = [
     "CheckpointError",

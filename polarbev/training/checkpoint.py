@@ -9,6 +9,8 @@ from typing import Any
 import torch
 
 from polarbev.atomic import atomic_write
+from polarbev.config import PolarBEVConfig
+from polarbev.model import PolarBEV
 
 FORMAT = "polarbev-checkpoint"
 FORMAT_VERSION = 1
@@ -51,3 +53,11 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     if missing:
         raise CheckpointError(f"{path} lacks the checkpoint fields {missing}")
     return state
+
+
+def load_model(checkpoint: str | Path, device: str | torch.device = "cpu") -> PolarBEV:
+    """The model of a checkpoint written by :func:`polarbev.training.train`, in eval mode on ``device``."""
+    state = load_checkpoint(checkpoint)
+    model = PolarBEV(PolarBEVConfig.from_dict(state["config"]))
+    model.load_state_dict(state["model"])
+    return model.to(device).eval()

@@ -9,6 +9,24 @@ from polarbev.config import VisibilityMode
 
 Precision = Literal["fp32", "bf16", "fp16"]
 
+RESUME_FIXED_FIELDS = (
+    "train_split",
+    "preset",
+    "overrides",
+    "visibility",
+    "steps",
+    "batch_size",
+    "global_batch",
+    "max_lr",
+    "weight_decay",
+    "grad_clip",
+    "precision",
+    "seed",
+)
+"""TrainConfig fields a resumed run must share with its checkpoint: they fix the model, the
+schedule, the data order or the maths of a step, so a different value would not continue the run.
+The others (paths, workers, device, intervals, time bound, progress) may change on resume."""
+
 
 @dataclass
 class TrainConfig:

@@ -9,10 +9,10 @@ from pathlib import Path
 
 from polarbev.atomic import atomic_write_text
 from polarbev.training.arguments import add_data_arguments
+from polarbev.training.checkpoint import load_model
 from polarbev.training.data import evaluation_batches
 from polarbev.training.distributed import init_distributed, shutdown_distributed
 from polarbev.training.evaluation import evaluate, evaluation_label_sets, format_results
-from polarbev.training.loop import load_model
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -45,14 +45,6 @@ def build_model_config(cfg: TrainConfig) -> PolarBEVConfig:
     return PolarBEVConfig.from_dict(data)
 
 
-def load_model(checkpoint: str | Path, device: str | torch.device = "cpu") -> PolarBEV:
-    """The model of a checkpoint written by :func:`train`, in eval mode on ``device``."""
-    state = load_checkpoint(checkpoint)
-    model = PolarBEV(PolarBEVConfig.from_dict(state["config"]))
-    model.load_state_dict(state["model"])
-    return model.to(device).eval()
-
-
 @dataclass
 class Position:
     """Where the run stands: optimiser steps done and the data position of this rank."""
