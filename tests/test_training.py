@@ -4,9 +4,12 @@ import itertools
 import json
 import math
 import os
+import re
+import signal
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -14,11 +17,13 @@ import torch
 
 import polarbev
 from polarbev import PolarBEV
+from polarbev.filelock import LockedError, file_lock
 from polarbev.losses import PolarBEVLoss
+from polarbev.ops.testing import fresh_generator
 from polarbev.training import TrainConfig, Trainer, build_model_config, load_checkpoint, load_model, train
 from polarbev.training.distributed import init_distributed
 from polarbev.training.evaluation import evaluate, evaluation_label_sets
-from polarbev.training.loop import training_batches
+from polarbev.training.loop import LOCK_NAME, training_batches
 from polarbev.training.metrics_log import MetricsLog
 
 pytestmark = pytest.mark.slow
@@ -87,28 +92,134 @@ def test_tiny_model_learns_the_synthetic_scenes(dataroot, tmp_path):
     assert Path(result["plot"]).stat().st_size > 0
 
 
-def test_ctrl_c_saves_and_resume_reproduces_the_next_steps(dataroot, tmp_path, monkeypatch):
+def final_weights(checkpoint: Path) -> dict[str, torch.Tensor]:
+    state = load_checkpoint(checkpoint)
+    return {**state["model"], **{f"criterion.{k}": v for k, v in state["criterion"].items()}}
+
+
+def assert_same_weights(actual: dict[str, torch.Tensor], expected: dict[str, torch.Tensor]) -> None:
+    assert actual.keys() == expected.keys()
+    differing = [name for name in expected if not torch.equal(actual[name], expected[name])]
+    assert not differing, f"{len(differing)} tensors differ after resume, e.g. {differing[:3]}"
+
+
+def test_ctrl_c_inside_a_step_finishes_it_saves_and_resume_is_bit_exact(dataroot, tmp_path, monkeypatch):
+    """A real SIGINT, delivered in the middle of an optimiser step (inside a forward, at a random
+    call of the loss): the step completes, the checkpoint is saved, and resuming gives the same
+    losses and bit-identical weights as a run never interrupted."""
     full = tmp_path / "full"
-    train(tiny_config(dataroot, full))
+    train(tiny_config(dataroot, full, steps=5, global_batch=4))  # two forward/backward passes per step
     expected = losses_by_step(full)
-    assert sorted(expected) == [1, 2, 3, 4]
+    assert sorted(expected) == [1, 2, 3, 4, 5]
 
     interrupted = tmp_path / "interrupted"
-    original_step = Trainer.optimiser_step
+    generator, seed = fresh_generator()
+    interrupt_at = int(torch.randint(3, 8, (1,), generator=generator))  # a pass of step 2, 3 or 4
+    forward, calls = PolarBEVLoss.forward, itertools.count(1)
 
-    def step_until_ctrl_c(self, batches):
-        if self.position.step == 2:
-            raise KeyboardInterrupt
-        return original_step(self, batches)
+    def interrupting_forward(self, outputs, targets):
+        if next(calls) == interrupt_at:
+            os.kill(os.getpid(), signal.SIGINT)
+        return forward(self, outputs, targets)
 
-    monkeypatch.setattr(Trainer, "optimiser_step", step_until_ctrl_c)
-    with pytest.raises(KeyboardInterrupt):
-        train(tiny_config(dataroot, interrupted))
+    monkeypatch.setattr(PolarBEVLoss, "forward", interrupting_forward)
+    result = train(tiny_config(dataroot, interrupted, steps=5, global_batch=4))
     monkeypatch.undo()
-    assert load_checkpoint(interrupted / "last.pt")["step"] == 2, "Ctrl-C must save before exiting"
+    stopped_after = (interrupt_at + 1) // 2
+    assert result["stopped"] == "interrupted"
+    saved = load_checkpoint(interrupted / "last.pt")["step"]
+    assert saved == stopped_after, f"the step in flight must finish (SIGINT in pass {interrupt_at}, seed {seed})"
+    assert sorted(losses_by_step(interrupted)) == list(range(1, stopped_after + 1))
 
-    train(tiny_config(dataroot, interrupted, resume=str(interrupted / "last.pt")))
+    train(tiny_config(dataroot, interrupted, steps=5, global_batch=4, resume=str(interrupted / "last.pt")))
     assert losses_by_step(interrupted) == expected
+    assert_same_weights(final_weights(interrupted / "last.pt"), final_weights(full / "last.pt"))
+
+
+def train_command(dataroot: Path, output_dir: Path, steps: int, *extra: str) -> list[str]:
+    """``polarbev train`` with the options of :func:`tiny_config`, two loader workers, a loss row every step."""
+    return [
+        *(sys.executable, "-m", "polarbev", "train", "--dataroot", str(dataroot), "--version", "v1.0-mini"),
+        *("--output-dir", str(output_dir), "--preset", "tiny", "--steps", str(steps), "--batch-size", "2"),
+        *("--global-batch", "0", "--workers", "2", "--log-every", "1", "--val-every", "1000"),
+        *("--checkpoint-every", "1000", "--max-val-samples", "4", "--no-progress", *extra),
+    ]
+
+
+def wait_for_logged_steps(process: subprocess.Popen, log: Path, steps: int, timeout: float = 300.0) -> None:
+    deadline = time.monotonic() + timeout
+    while len(losses_by_step(log.parent)) < steps:
+        assert process.poll() is None, f"training exited early: {process.communicate()[0]}"
+        assert time.monotonic() < deadline, f"no {steps} steps logged in {timeout} s"
+        time.sleep(0.05)
+
+
+def test_ctrl_c_in_a_terminal_with_loader_workers_saves_once_and_resumes_bit_exact(dataroot, tmp_path):
+    """Ctrl-C as a terminal sends it: SIGINT to the whole process group (the loader's two workers
+    too) at a random moment of a step, then a second Ctrl-C while the run finishes the step and
+    saves. The run exits with 130 and a loadable checkpoint; resuming reproduces an uninterrupted run."""
+    steps = 10
+    full, run = tmp_path / "full", tmp_path / "run"
+    subprocess.run(train_command(dataroot, full, steps), check=True, timeout=600, capture_output=True)
+    expected = losses_by_step(full)
+
+    generator, seed = fresh_generator()
+    delay, second = torch.rand(2, generator=generator).tolist()
+    process = subprocess.Popen(
+        train_command(dataroot, run, steps), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True
+    )
+    wait_for_logged_steps(process, run / "metrics.jsonl", 2)
+    time.sleep(0.5 * delay)
+    os.killpg(process.pid, signal.SIGINT)
+    time.sleep(0.2 * second)
+    os.killpg(process.pid, signal.SIGINT)
+    output = process.communicate(timeout=300)[0].decode()
+    context = f"(seed {seed}) output:\n{output}"
+    assert process.returncode == 130, context
+    saved = load_checkpoint(run / "last.pt")["step"]
+    assert 2 <= saved < steps, context
+    assert sorted(losses_by_step(run)) == list(range(1, saved + 1)), context
+    assert not list(run.glob(".last.pt.*")), "no temporary file may be left"
+    assert "Traceback" not in output, context
+
+    subprocess.run(train_command(dataroot, run, steps, "--resume", str(run / "last.pt")), check=True, timeout=600)
+    assert losses_by_step(run) == expected, context
+    assert_same_weights(final_weights(run / "last.pt"), final_weights(full / "last.pt"))
+
+
+def test_resume_with_a_different_recipe_is_an_error_naming_the_fields(dataroot, tmp_path):
+    run = tmp_path / "run"
+    train(tiny_config(dataroot, run, steps=1))
+    with pytest.raises(ValueError, match=r"batch_size=2, max_lr=0\.004; this run has batch_size=4, max_lr=0\.001"):
+        train(tiny_config(dataroot, run, steps=1, batch_size=4, max_lr=1e-3, resume=str(run / "last.pt")))
+
+
+def test_a_second_run_into_the_same_output_folder_is_refused_and_stale_temporaries_are_removed(dataroot, tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    stale = run / ".last.pt.k1ll3d.tmp"
+    stale.write_bytes(b"half a checkpoint")
+    refused = pytest.raises(LockedError, match=re.escape(f"{run} is in use by another training run"))
+    with file_lock(run / LOCK_NAME, wait=False), refused:
+        train(tiny_config(dataroot, run, steps=1))
+    assert stale.exists(), "a refused run must not touch the folder"
+    train(tiny_config(dataroot, run, steps=1))
+    assert not stale.exists()
+    assert sorted(path.name for path in run.glob(".last.pt*")) == []
+
+
+def test_validation_runs_once_at_the_end_and_files_get_the_umask(dataroot, tmp_path):
+    previous = os.umask(0o022)
+    try:
+        result = train(tiny_config(dataroot, tmp_path / "run", steps=3, val_every=2))
+    finally:
+        os.umask(previous)
+    validated = [
+        row["step"] for row in MetricsLog(tmp_path / "run" / "metrics.jsonl").rows() if "val/model/mask/iou" in row
+    ]
+    assert validated == [2, 3]
+    for path in (result["checkpoint"], result["plot"]):
+        assert Path(path).stat().st_mode & 0o777 == 0o644, path
 
 
 def test_time_limit_stops_and_saves(dataroot, tmp_path):

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import torch
 from torch.utils.data import DataLoader, Dataset, Subset
 
 from polarbev.config import PolarBEVConfig
 from polarbev.training.config import TrainConfig
 from polarbev.training.distributed import DistributedContext
 from polarbev.training.evaluation import LabelSets, evaluation_label_sets
+from polarbev.training.interrupt import ignore_interrupts
 
 
 def build_datasets(cfg: TrainConfig, model_config: PolarBEVConfig) -> tuple[Dataset, Dataset, LabelSets]:
@@ -38,8 +40,19 @@ def build_datasets(cfg: TrainConfig, model_config: PolarBEVConfig) -> tuple[Data
 
 def evaluation_batches(dataset: Dataset, context: DistributedContext, batch_size: int, num_workers: int) -> DataLoader:
     """This rank's share of ``dataset`` (samples rank, rank + world, ...; no padding, so pooled
-    counters over the ranks equal a single-process pass), in order."""
+    counters over the ranks equal a single-process pass), in order.
+
+    The loader has its own random generator, so a validation pass leaves the global RNG (and with
+    it the training that follows) as it was; its workers ignore Ctrl-C, which the main process handles.
+    """
     from polarbev.data import collate
 
     share = Subset(dataset, range(context.rank, len(dataset), context.world_size))
-    return DataLoader(share, batch_size=batch_size, num_workers=num_workers, collate_fn=collate)
+    return DataLoader(
+        share,
+        batch_size=batch_size,
+        num_workers=num_workers,
+        collate_fn=collate,
+        worker_init_fn=ignore_interrupts,
+        generator=torch.Generator(),
+    )

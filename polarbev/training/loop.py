@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import itertools
 import logging
 import math
 import time
@@ -15,14 +16,17 @@ import torch
 from torch.utils.data import DataLoader
 from tqdm.auto import tqdm
 
+from polarbev.atomic import remove_stale_temporaries
 from polarbev.config import PolarBEVConfig, preset
+from polarbev.filelock import LockedError, file_lock
 from polarbev.losses import PolarBEVLoss
 from polarbev.model import PolarBEV
 from polarbev.training.checkpoint import load_checkpoint, save_checkpoint
-from polarbev.training.config import TrainConfig
+from polarbev.training.config import RESUME_FIXED_FIELDS, TrainConfig
 from polarbev.training.data import build_datasets, evaluation_batches
 from polarbev.training.distributed import DistributedContext, init_distributed, shutdown_distributed, wrap_for_training
 from polarbev.training.evaluation import autocast, evaluate, move_batch
+from polarbev.training.interrupt import StopRequest, ignore_interrupts
 from polarbev.training.metrics_log import MetricsLog
 from polarbev.training.optim import build_optimizer, build_scheduler
 from polarbev.training.sampler import ResumableShardedSampler
@@ -31,6 +35,8 @@ from polarbev.training.state import capture_rng_state, restore_rng_state, seed_e
 LOGGER = logging.getLogger(__name__)
 
 CHECKPOINT_NAME = "last.pt"
+LOCK_NAME = ".polarbev-train.lock"
+"""Held by the process that writes an output folder, for the whole run."""
 PLOTTED_TRAINING_KEYS = ("total", "segmentation", "centerness", "offset", "lr", "samples_per_s")
 """Training-row metrics drawn in ``training_curves.png`` (with every validation IoU and PQ)."""
 
@@ -158,6 +164,8 @@ class Trainer:
         self.device = context.device
         self.output_dir = Path(cfg.output_dir)
         resume_state = load_checkpoint(cfg.resume) if cfg.resume else None
+        if resume_state:
+            check_resumable(cfg, resume_state["train"])
         self.model_config = (
             PolarBEVConfig.from_dict(resume_state["config"]) if resume_state else build_model_config(cfg)
         )
@@ -176,6 +184,7 @@ class Trainer:
             collate_fn=_collate(),
             drop_last=True,
             pin_memory=self.device.type == "cuda",
+            worker_init_fn=ignore_interrupts,
             generator=torch.Generator().manual_seed(cfg.seed + context.rank),  # keeps the global RNG untouched
         )
         self.model = PolarBEV(self.model_config).to(self.device)
@@ -190,6 +199,12 @@ class Trainer:
         self.pending = PendingMetrics(context.distributed)
         self.log = MetricsLog(self.output_dir / "metrics.jsonl")
         self.last_validation: dict[str, dict[str, float]] = {}
+        self.validated_step: int | None = None
+        self.saved_step: int | None = None
+        self.stop = StopRequest()
+        if context.is_main:
+            for stale in remove_stale_temporaries(self.output_dir / CHECKPOINT_NAME):
+                LOGGER.info("removed %s, left by a save that was killed", stale)
         if resume_state:
             self._restore(resume_state)
         elif context.is_main and self.log.path.exists():
@@ -198,11 +213,6 @@ class Trainer:
     # -- checkpoints ---------------------------------------------------------------------
 
     def _restore(self, state: dict[str, Any]) -> None:
-        if state["train"]["steps"] != self.cfg.steps:
-            raise ValueError(
-                f"the checkpoint's one-cycle schedule spans {state['train']['steps']} steps; resume with --steps "
-                f"{state['train']['steps']} (got {self.cfg.steps})"
-            )
         self.model.load_state_dict(state["model"])
         self.criterion.load_state_dict(state["criterion"])
         self.optimizer.load_state_dict(state["optimizer"])
@@ -237,6 +247,7 @@ class Trainer:
             rngs = [None] * self.context.world_size
             torch.distributed.all_gather_object(positions, position)
             torch.distributed.all_gather_object(rngs, rng)
+        self.saved_step = self.position.step
         if not self.context.is_main:
             return None
         return save_checkpoint(
@@ -285,12 +296,37 @@ class Trainer:
         self.position.step += 1
         self.pending.record(self.position.step, means, grad_norm)
 
-    def validate(self) -> dict[str, dict[str, float]]:
-        """Score the model on the validation split, once the pending losses are read and found finite."""
+    def validate(self) -> dict[str, dict[str, float]] | None:
+        """Score the model on the validation split, once the pending losses are read and found finite.
+
+        Returns None, and records nothing, when Ctrl-C cut the pass short (one process; under DDP
+        the ranks pool their counters, so every rank finishes the pass).
+        """
         self.pending.read()
         batches = evaluation_batches(self.val_set, self.context, self.cfg.batch_size, self.cfg.num_workers)
-        self.last_validation = evaluate(self.model, batches, self.label_sets, self.device, self.cfg.precision)
-        return self.last_validation
+        if not self.context.distributed:
+            batches = itertools.takewhile(lambda _: not self.stop.requested, batches)
+        results = evaluate(self.model, batches, self.label_sets, self.device, self.cfg.precision)
+        if self.stop.requested and not self.context.distributed:
+            return None
+        self.last_validation, self.validated_step = results, self.position.step
+        self._log({"step": self.position.step, **_flatten(results)})
+        return results
+
+    def stop_agreed(self) -> bool:
+        """Whether Ctrl-C asked this run to stop now, after the step just done.
+
+        One process: the flag, every step. Under DDP all ranks must stop at the same step, so the
+        flags are max-reduced, at log steps only (a collective costs a device sync): a run under
+        ``torchrun`` stops within ``log_every`` steps of the Ctrl-C.
+        """
+        if not self.context.distributed:
+            return self.stop.requested
+        if self.position.step % self.cfg.log_every:
+            return False
+        flag = torch.tensor(float(self.stop.requested), device=self.device)
+        torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
+        return bool(flag.item())
 
     def run(self) -> dict[str, Any]:
         """Train up to ``cfg.steps``, logging, validating and saving on their intervals; see :func:`train`.
@@ -299,6 +335,11 @@ class Trainer:
         (and checked for NaN/inf) every ``log_every`` steps, before validation and checkpoints,
         and at the end, so a non-finite loss stops the run with ``FloatingPointError`` within
         ``log_every`` steps and is never saved.
+
+        Ctrl-C (SIGINT) lets the step in flight finish, skips the validation due (or cuts one in
+        progress short, unrecorded), saves the checkpoint and returns with ``stopped`` =
+        "interrupted"; resuming from that checkpoint continues exactly. Further Ctrl-C while
+        finishing or saving is noted and ignored.
         """
         cfg = self.cfg
         batches = training_batches(self.loader, self.sampler, self.position)
@@ -311,7 +352,7 @@ class Trainer:
         throughput = Throughput(cfg.batch_size * self.accumulate * self.context.world_size, self.position.step)
         started = time.monotonic()
         stopped = "finished"
-        try:
+        with self.stop:
             while self.position.step < cfg.steps:
                 if cfg.max_minutes is not None and time.monotonic() - started > 60 * cfg.max_minutes:
                     stopped = "time limit"
@@ -321,20 +362,24 @@ class Trainer:
                 progress.update(1)
                 if step % cfg.log_every == 0 or step == cfg.steps:
                     self._log_training(progress, throughput, started)
+                if self.stop_agreed():
+                    stopped = "interrupted"
+                    break
                 if step % cfg.val_every == 0 or step == cfg.steps:
-                    self._log({"step": step, **_flatten(self.validate())})
+                    self.validate()
+                if self.stop_agreed():
+                    stopped = "interrupted"
+                    break
                 if step % cfg.checkpoint_every == 0:
                     self.save()
-        except KeyboardInterrupt:
             progress.close()
-            path = self.save()
-            if self.context.is_main:
-                LOGGER.warning("interrupted at step %d; saved %s", self.position.step, path)
-            raise
-        progress.close()
-        if not self.last_validation or self.position.step % cfg.val_every:
-            self._log({"step": self.position.step, **_flatten(self.validate())})
-        checkpoint = self.save()
+            if stopped != "interrupted" and self.validated_step != self.position.step:
+                self.validate()
+            if self.saved_step != self.position.step:
+                self.save()
+        checkpoint = self.output_dir / CHECKPOINT_NAME if self.context.is_main else None
+        if stopped == "interrupted" and self.context.is_main:
+            LOGGER.warning("interrupted after step %d; saved %s (continue: --resume)", self.position.step, checkpoint)
         plot = self._plot()
         return {
             "step": self.position.step,
@@ -376,6 +421,17 @@ class Trainer:
         return Path(plot_training_curves(rows, self.output_dir / "training_curves.png", keys=keys))
 
 
+def check_resumable(cfg: TrainConfig, checkpoint_train: dict[str, Any]) -> None:
+    """Raise ``ValueError`` naming every :data:`RESUME_FIXED_FIELDS` field in which ``cfg`` differs
+    from the run that wrote the checkpoint (its ``train`` dict); such a run would not continue it."""
+    current = cfg.to_dict()
+    changed = [name for name in RESUME_FIXED_FIELDS if checkpoint_train.get(name, current[name]) != current[name]]
+    if changed:
+        was = ", ".join(f"{name}={checkpoint_train[name]!r}" for name in changed)
+        now = ", ".join(f"{name}={current[name]!r}" for name in changed)
+        raise ValueError(f"{cfg.resume}: the checkpoint's run used {was}; this run has {now}, so it would not continue")
+
+
 def _flatten(results: dict[str, dict[str, float]]) -> dict[str, float]:
     """``{"setting2/mask": {"iou": ...}}`` -> ``{"val/setting2/mask/iou": ...}`` (finite values only)."""
     return {
@@ -392,15 +448,31 @@ def _collate():
     return collate
 
 
+def lock_output_folder(stack: contextlib.ExitStack, output_dir: Path) -> None:
+    """Take the lock of a run's output folder, without waiting, until ``stack`` closes.
+
+    Raises:
+        LockedError: another run writes ``output_dir`` now.
+    """
+    try:
+        stack.enter_context(file_lock(output_dir / LOCK_NAME, wait=False))
+    except LockedError as error:
+        message = f"{output_dir} is in use by another training run ({error}); choose another --output-dir"
+        raise LockedError(message) from None
+
+
 def train(cfg: TrainConfig) -> dict[str, Any]:
     """Train (or resume) one run; under ``torchrun`` every process calls this.
 
-    Returns the final step, why it stopped ("finished" / "time limit"), the validation scores,
+    Returns the final step, why it stopped ("finished" / "time limit" / "interrupted"), the validation scores,
     and the paths of the checkpoint, metrics log and curve plot (None on ranks > 0).
     """
     context = init_distributed(cfg.device)
     try:
-        return Trainer(cfg, context).run()
+        with contextlib.ExitStack() as stack:
+            if context.is_main:
+                lock_output_folder(stack, Path(cfg.output_dir))
+            return Trainer(cfg, context).run()
     finally:
         if context.distributed:
             shutdown_distributed()

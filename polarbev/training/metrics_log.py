@@ -6,6 +6,8 @@ import json
 from pathlib import Path
 from typing import Any
 
+from polarbev.atomic import atomic_write_text
+
 
 class MetricsLog:
     """Append-only JSONL file at ``path``; :meth:`rows` reads it back (for plots and resume)."""
@@ -20,11 +22,13 @@ class MetricsLog:
             file.flush()
 
     def rows(self) -> list[dict[str, Any]]:
+        """The complete rows; a last line without its newline (a write cut off by a kill) is left out."""
         if not self.path.exists():
             return []
-        return [json.loads(line) for line in self.path.read_text(encoding="utf-8").splitlines() if line.strip()]
+        complete = self.path.read_text(encoding="utf-8").split("\n")[:-1]
+        return [json.loads(line) for line in complete if line.strip()]
 
     def truncate_after(self, step: int) -> None:
-        """Drop rows past ``step`` (a resumed run rewrites them)."""
+        """Drop rows past ``step`` (a resumed run rewrites them), atomically."""
         kept = [row for row in self.rows() if row.get("step", 0) <= step]
-        self.path.write_text("".join(json.dumps(row, sort_keys=True) + "\n" for row in kept), encoding="utf-8")
+        atomic_write_text(self.path, "".join(json.dumps(row, sort_keys=True) + "\n" for row in kept))
