@@ -110,3 +110,47 @@ def ring_rig_lidar2img(
         for index in range(num_cameras)
     ]
     return torch.stack(matrices).float()
+
+
+PROJECTION_FAULTS = (
+    "non-finite entries",
+    "a zero depth row (lidar2img[2, :3] = 0: every point at the same depth)",
+    "a singular 3x3 block (lidar2img[:3, :3] cannot separate points)",
+)
+"""What :func:`projection_faults` reports, in the order of its last axis."""
+
+ZERO_DEPTH_ROW = 1e-6
+"""A depth row ``lidar2img[2, :3]`` whose entries are all at most this (per metre) counts as zero."""
+
+SINGULAR_RATIO = 1e-5
+"""A 3x3 block with ``|det| <= SINGULAR_RATIO * (product of its row norms)`` counts as singular.
+The ratio is at most 1 (Hadamard) and free of scale; a pinhole ``K @ [R | t]`` has
+``fx / hypot(fx, cx) * fy / hypot(fy, cy)``, about 0.3 or more for any real camera."""
+
+
+def projection_faults(lidar2img: torch.Tensor) -> torch.Tensor:
+    """Which ``lidar2img`` matrices (..., 4, 4) cannot project BEV points into an image: (..., 3) bool.
+
+    The last axis follows :data:`PROJECTION_FAULTS`: non-finite entries; a zero depth row (the depth
+    does not vary with the point, so every point lies at one depth: none visible when it is 0);
+    a singular 3x3 block (distinct points land on one pixel). Only rows 0-2 project (row 3 is
+    unused), and a matrix shows at most one fault: the first that applies. Elementwise work only,
+    on the tensor's device; nothing is read back.
+    """
+    block = lidar2img[..., :3, :3].to(torch.promote_types(lidar2img.dtype, torch.float32))
+    finite = torch.isfinite(lidar2img).flatten(-2).all(-1)
+    zero_depth = finite & (block[..., 2, :].abs().amax(-1) <= ZERO_DEPTH_ROW)
+    det = (block[..., 0, :] * torch.linalg.cross(block[..., 1, :], block[..., 2, :], dim=-1)).sum(-1)
+    bound = block.norm(dim=-1).prod(-1)
+    singular = finite & ~zero_depth & ~(det.abs() > SINGULAR_RATIO * bound)
+    return torch.stack([~finite, zero_depth, singular], dim=-1)
+
+
+def describe_projection_faults(faults: torch.Tensor) -> list[tuple[str, list[list[int]]]]:
+    """``(fault, indices)`` for each fault of :func:`projection_faults`'s output present in ``faults``:
+    the indices (over its leading axes) of the matrices that have it. Reads the tensor back."""
+    return [
+        (name, faults[..., index].nonzero().tolist())
+        for index, name in enumerate(PROJECTION_FAULTS)
+        if bool(faults[..., index].any())
+    ]

@@ -32,6 +32,7 @@ from polarbev.data.transforms import (
     pose_matrix,
     quaternion_matrices,
 )
+from polarbev.geometry import describe_projection_faults, projection_faults
 
 LabelSets = Mapping[str, tuple[BEVGridConfig, VisibilityMode]]
 
@@ -155,7 +156,8 @@ class NuScenesBEV(Dataset):
     A sample is a dict: ``images`` float32 (6, 3, H, W) ImageNet-normalised; ``lidar2img`` float32
     (6, 4, 4) BEV point -> (u d, v d, d, 1) in input pixels; ``intrinsics`` float32 (6, 3, 3) of the
     input images; ``sample_token`` str; ``targets`` name -> :func:`polarbev.data.labels.rasterise` output.
-    Building a sample raises ``ValueError`` naming the sample and cameras whose ``lidar2img`` is not finite.
+    Building a sample raises ``ValueError`` naming the sample and the cameras whose ``lidar2img`` cannot
+    project (:func:`polarbev.geometry.projection_faults`: non-finite, a zero depth row, a singular 3x3 block).
     """
 
     def __init__(
@@ -213,11 +215,14 @@ class NuScenesBEV(Dataset):
             intrinsics.append(adjusted)
             projections.append(lidar2img(adjusted, entry.cam_from_bev[camera]))
         projection = np.stack(projections).astype(np.float32)
-        non_finite = ~np.isfinite(projection).all(axis=(1, 2))
-        if non_finite.any():
-            cameras = [CAMERA_NAMES[camera] for camera in np.flatnonzero(non_finite)]
+        faults = projection_faults(torch.from_numpy(projection))
+        if bool(faults.any()):
+            found = "; ".join(
+                f"of {[CAMERA_NAMES[camera] for (camera,) in cameras]} has {fault}"
+                for fault, cameras in describe_projection_faults(faults)
+            )
             raise ValueError(
-                f"sample {entry.token}: lidar2img of {cameras} has non-finite entries; expected finite calibration "
+                f"sample {entry.token}: lidar2img {found}; expected finite calibration that projects "
                 "(calibrated_sensor camera_intrinsic, translation, rotation and the ego poses)"
             )
         return {

@@ -54,9 +54,20 @@ class ImageEncoder(nn.Module):
     projected to ``out_channels``.
 
     Input (B, 3, H, W) normalised images; output (B, out_channels, H/8, W/8).
+
+    ``pretrained``: a local EfficientNet state dict to start from; without one a warning says the
+    backbone starts from random init. ``weights_from_checkpoint=True``: the caller loads every weight
+    next, so neither is done.
     """
 
-    def __init__(self, out_channels: int = 64, pretrained: str | None = None, name: str = "efficientnet-b4") -> None:
+    def __init__(
+        self,
+        out_channels: int = 64,
+        pretrained: str | None = None,
+        name: str = "efficientnet-b4",
+        *,
+        weights_from_checkpoint: bool = False,
+    ) -> None:
         super().__init__()
         self.name = name
         backbone = EfficientNet.from_name(name)
@@ -73,7 +84,9 @@ class ImageEncoder(nn.Module):
             ConvBNReLU(128, 128),
             nn.Conv2d(128, out_channels, 1),
         )
-        if pretrained is not None:
+        if weights_from_checkpoint:
+            LOGGER.debug("encoder built for weights loaded next (a checkpoint): no pretrained or random-init start")
+        elif pretrained is not None:
             self.load_backbone(pretrained)
         else:
             LOGGER.warning("no pretrained encoder weights given: the EfficientNet backbone starts from random init")

@@ -32,16 +32,25 @@ class PolarBEV(nn.Module):
       ``config.model.auxiliary_heads``);
     - ``polar`` dict of the same three maps on the query grid, (B, *, A, R);
     - ``heights`` (B, T, A, R) metres: the surface each iteration sampled at.
+
+    Inputs are checked first (:func:`polarbev.model.validation.check_inputs`): ``images`` must have
+    the parameters' dtype and both tensors the parameters' device.
+
+    ``weights_from_checkpoint=True`` builds the architecture for weights loaded next (what
+    :func:`polarbev.training.load_model` does): ``config.model.pretrained_encoder`` is not read and
+    the random-init warning of the encoder is not logged.
     """
 
-    def __init__(self, config: PolarBEVConfig | None = None) -> None:
+    def __init__(self, config: PolarBEVConfig | None = None, *, weights_from_checkpoint: bool = False) -> None:
         super().__init__()
         self.config = config = config or PolarBEVConfig()
         model = config.model
         channels = model.feature_channels
         self.grid_shape = config.query_shape
         circular = config.wraps
-        self.image_encoder = ImageEncoder(channels, model.pretrained_encoder, model.encoder_name)
+        self.image_encoder = ImageEncoder(
+            channels, model.pretrained_encoder, model.encoder_name, weights_from_checkpoint=weights_from_checkpoint
+        )
         self.queries = GridQueries(self.grid_shape, channels, model.decomposed_embedding)
         self.surface = SurfaceInit(channels, model.z_range, model.z_hypothesis)
         self.iterations = nn.ModuleList(
@@ -102,7 +111,8 @@ class PolarBEV(nn.Module):
         return features.permute(0, 2, 3, 1).reshape(batch, cameras, *features.shape[-2:], features.shape[1])
 
     def forward(self, images: torch.Tensor, lidar2img: torch.Tensor) -> dict[str, object]:
-        check_inputs(images, lidar2img, self.config)
+        stem = self.image_encoder.stem[0].weight  # the first layer the images meet
+        check_inputs(images, lidar2img, self.config, stem.dtype, stem.device)
         batch = images.shape[0]
         image_size = (self.config.image.height, self.config.image.width)
         z_range = self.config.model.z_range

@@ -6,6 +6,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
 
 from polarbev.config import VisibilityMode
+from polarbev.runtime import default_loader_workers
 
 Precision = Literal["fp32", "bf16", "fp16"]
 
@@ -44,6 +45,8 @@ class TrainConfig:
         global_batch: samples per optimiser step over all processes (gradient accumulation
             makes up the difference); None = ``batch_size * world_size``.
         precision: autocast dtype; fp16 uses a gradient scaler.
+        num_workers: DataLoader worker processes; by default sized from this process's CPU cores
+            (:func:`polarbev.runtime.default_loader_workers`).
         max_minutes: stop (and save) after this wall time, None = no bound.
         resume: a checkpoint to continue from exactly (model, optimiser, schedule, scaler,
             step, data position, random state).
@@ -64,7 +67,7 @@ class TrainConfig:
     weight_decay: float = 1e-7
     grad_clip: float = 5.0
     precision: Precision = "fp32"
-    num_workers: int = 4
+    num_workers: int = field(default_factory=default_loader_workers)
     log_every: int = 10
     val_every: int = 1000
     checkpoint_every: int = 1000

@@ -12,15 +12,17 @@ from polarbev.training.evaluation import LabelSets, evaluation_label_sets
 from polarbev.training.interrupt import ignore_interrupts
 
 
-def build_datasets(cfg: TrainConfig, model_config: PolarBEVConfig) -> tuple[Dataset, Dataset, LabelSets]:
+def build_datasets(
+    cfg: TrainConfig, model_config: PolarBEVConfig, verbose: bool = False
+) -> tuple[Dataset, Dataset, LabelSets]:
     """The training split (targets ``"train"`` on the model's grid and ``cfg.visibility``), the
     validation split (every evaluation label set), and those label sets. One devkit instance is
-    shared by both."""
+    shared by both; ``verbose`` lets it report its table loading (half a minute for v1.0-trainval)."""
     from nuscenes.nuscenes import NuScenes
 
     from polarbev.data import NuScenesBEV
 
-    nusc = NuScenes(version=cfg.version, dataroot=cfg.dataroot, verbose=False)
+    nusc = NuScenes(version=cfg.version, dataroot=cfg.dataroot, verbose=verbose)
     train_set = NuScenesBEV(
         cfg.dataroot,
         cfg.version,

@@ -170,7 +170,9 @@ class Trainer:
             PolarBEVConfig.from_dict(resume_state["config"]) if resume_state else build_model_config(cfg)
         )
         seed_everything(cfg.seed + context.rank)
-        self.train_set, self.val_set, self.label_sets = build_datasets(cfg, self.model_config)
+        self.train_set, self.val_set, self.label_sets = build_datasets(
+            cfg, self.model_config, verbose=cfg.progress and context.is_main
+        )
         self.sampler = ResumableShardedSampler(len(self.train_set), context.rank, context.world_size, cfg.seed)
         if len(self.sampler) < cfg.batch_size:
             raise ValueError(
@@ -187,7 +189,7 @@ class Trainer:
             worker_init_fn=ignore_interrupts,
             generator=torch.Generator().manual_seed(cfg.seed + context.rank),  # keeps the global RNG untouched
         )
-        self.model = PolarBEV(self.model_config).to(self.device)
+        self.model = PolarBEV(self.model_config, weights_from_checkpoint=resume_state is not None).to(self.device)
         self.criterion = PolarBEVLoss().to(self.device)
         self.wrapped = wrap_for_training(self.model, context)
         self.parameters = [*self.wrapped.parameters(), *self.criterion.parameters()]
