@@ -1,23 +1,30 @@
-"""``polarbev demo``: PolarBEV end to end in one command.
+"""``polarbev demo``: PolarBEV end to end in one command, in seconds on a CPU.
 
-1. A small synthetic nuScenes-format dataset is written to the cache (or reused when a complete
-   one with the same settings is there): ``$POLARBEV_CACHE`` or ``~/.cache/polarbev``, folder
-   ``synthetic-demo/<settings>``; ``--cache-dir`` replaces the cache root.
+1. A small synthetic nuScenes-format dataset is written to the cache, or reused when a complete
+   one with the same settings is there: ``$POLARBEV_CACHE`` or ``~/.cache/polarbev``, folder
+   ``synthetic-demo/<settings>``; ``--cache-dir`` replaces the cache root. Writing happens under a
+   file lock (``synthetic-demo/<settings>.lock``): a second demo on the same cache waits for the
+   writer and then reuses its dataset; a folder without the completion marker (an interrupted
+   run) is deleted and written again, only ever by the lock holder.
 2. It is read through nuscenes-devkit by :class:`polarbev.data.NuScenesBEV`.
-3. The model is loaded from ``--checkpoint``, or else the ``tiny`` preset is trained on the train
-   split by :func:`polarbev.training.train` for a bounded time (``--train-minutes``, 4 by default).
-   The number of steps is calibrated from the time of one training step, so that the one-cycle
-   schedule completes within the budget (``--steps`` fixes it instead).
+3. The model is loaded from the checkpoint shipped with the package
+   (:data:`SHIPPED_CHECKPOINT`, the ``tiny`` preset trained on a GPU on a synthetic dataset of
+   another seed, so the demo's val samples are unseen), or from ``--checkpoint``. ``--train``
+   instead trains the ``tiny`` preset from scratch on the train split for a fixed ``--steps``
+   (600 by default; minutes on a CPU, about one on a GPU) with :func:`polarbev.training.train`,
+   in a run folder of its own (``demo-runs/<settings>/<time>-<pid>``), and says when the
+   result is undertrained.
 4. Val samples spread over the split are predicted and drawn in the layout of the paper's
    qualitative figures (:func:`polarbev.viz.qualitative_figure`); IoU and PQ on those samples and
    the inference frames per second (batch 1, six cameras a frame) are printed.
+
+The result depends only on the settings, never on the machine's speed or load.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import shutil
 import time
@@ -28,18 +35,31 @@ from typing import Any
 import torch
 
 from polarbev import runtime
-from polarbev.config import preset
 from polarbev.metrics import IoUMetric, PanopticMetric
 from polarbev.model import PolarBEV
 from polarbev.postprocess import predict_instances
 
 VERSION = "v1.0-mini"
 LABEL_SET = "demo"
-MAX_STEPS = 600
-"""Most training steps of the demo: on a GPU about a minute. The tiny model starts to find the
-synthetic vehicles after about 300-400 steps of two samples (val IoU 0.15 at step 400 of 600)."""
+SHIPPED_CHECKPOINT = Path(__file__).parent / "assets" / "demo_tiny.pt"
+"""The checkpoint ``polarbev demo`` uses by default: the ``tiny`` preset trained by ``polarbev train``
+on a GPU (bench/train_demo_checkpoint.sh), weights in half precision (bench/slim_checkpoint.py)."""
+DEFAULT_STEPS = 600
+"""Training steps of ``polarbev demo --train``: on a GPU about a minute. The tiny model starts to find
+the synthetic vehicles after about 300-400 steps of two samples (val IoU 0.15 at step 400 of 600)."""
+UNDERTRAINED_STEPS = 400
+"""A ``--train`` run of fewer steps is reported as undertrained."""
+UNDERTRAINED_IOU = 0.10
+"""A ``--train`` run whose final validation IoU is below this is reported as undertrained."""
+EMPTY_IOU = 0.01
+"""Shown samples' IoU below this count as an empty prediction (the summary of ``--train`` then warns)."""
 COMPLETE_MARKER = "demo-dataset.json"
-"""Written into a dataset folder after generation finished; holds the generation settings."""
+"""Written (atomically) into a dataset folder after generation finished; holds the generation settings."""
+WAITING_MESSAGE = "waiting for another polarbev demo (pid {pid}) to finish writing the dataset ..."
+
+
+class MissingCheckpointError(FileNotFoundError):
+    """The checkpoint to load is not there (e.g. a source checkout without the shipped file)."""
 
 
 @dataclass(frozen=True)
@@ -71,31 +91,38 @@ def cache_root(override: str | Path | None = None) -> Path:
 def ensure_dataset(root: Path, spec: DatasetSpec, workers: int, progress: bool = True) -> Path:
     """The dataroot of ``spec`` under ``root/synthetic-demo``, written first unless a complete copy exists.
 
-    A folder without the completion marker (an interrupted run) is deleted and written again.
+    The check, the deletion of an incomplete folder (an interrupted run), the writing and the
+    completion marker all happen under the lock file ``root/synthetic-demo/<spec.key>.lock``: a
+    concurrent demo waits for the writer, then reuses the dataset. A complete folder is never
+    deleted, so the dataset may be read without the lock.
     """
+    from polarbev.atomic import atomic_write_text
     from polarbev.data.synthetic import write_synthetic_dataset
+    from polarbev.filelock import file_lock
 
     dataroot = root / "synthetic-demo" / spec.key
     marker = dataroot / COMPLETE_MARKER
     settings = json.dumps(asdict(spec))
-    if marker.is_file() and marker.read_text() == settings:
-        print(f"reusing the synthetic dataset in {dataroot}")
-        return dataroot
-    if dataroot.exists():
-        shutil.rmtree(dataroot)
-    print(
-        f"writing a synthetic nuScenes-format dataset ({spec.scenes} scenes x {spec.samples_per_scene}) to {dataroot}"
-    )
-    write_synthetic_dataset(
-        dataroot,
-        num_scenes=spec.scenes,
-        samples_per_scene=spec.samples_per_scene,
-        seed=spec.seed,
-        image_size=spec.camera_size,
-        workers=workers,
-        progress=progress,
-    )
-    marker.write_text(settings)
+    with file_lock(root / "synthetic-demo" / f"{spec.key}.lock", waiting_message=WAITING_MESSAGE):
+        if marker.is_file() and marker.read_text() == settings:
+            print(f"reusing the synthetic dataset in {dataroot}")
+            return dataroot
+        if dataroot.exists():
+            shutil.rmtree(dataroot)
+        print(
+            f"writing a synthetic nuScenes-format dataset ({spec.scenes} scenes x {spec.samples_per_scene}) "
+            f"to {dataroot}"
+        )
+        write_synthetic_dataset(
+            dataroot,
+            num_scenes=spec.scenes,
+            samples_per_scene=spec.samples_per_scene,
+            seed=spec.seed,
+            image_size=spec.camera_size,
+            workers=workers,
+            progress=progress,
+        )
+        atomic_write_text(marker, settings)
     return dataroot
 
 
@@ -111,40 +138,63 @@ def synchronize(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def seconds_per_step(config: Any, batch: dict[str, Any], device: torch.device) -> float:
-    """Wall time of one training forward + backward of a fresh model on ``batch`` (after a warm-up)."""
-    from polarbev.losses import PolarBEVLoss
-
-    model = PolarBEV(config).to(device).train()
-    loss_fn = PolarBEVLoss().to(device)
-    images, lidar2img = batch["images"].to(device), batch["lidar2img"].to(device)
-    targets = {key: value.to(device) for key, value in batch["targets"][LABEL_SET].items()}
-    timings = []
-    for _ in range(2):
-        start = time.perf_counter()
-        loss_fn(model(images, lidar2img), targets)[0].backward()
-        synchronize(device)
-        timings.append(time.perf_counter() - start)
-    return timings[-1]
+def new_run_dir(parent: Path) -> Path:
+    """A new, empty folder ``parent/<YYYYmmdd-HHMMSS>-<pid>`` (``-2``, ``-3``, ... appended when taken)."""
+    parent.mkdir(parents=True, exist_ok=True)
+    base = f"{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
+    for attempt in range(1, 1000):
+        path = parent / (base if attempt == 1 else f"{base}-{attempt}")
+        try:
+            path.mkdir()
+        except FileExistsError:
+            continue
+        return path
+    raise FileExistsError(f"no free run folder {base}-N under {parent}")
 
 
-def train_demo_model(
-    dataroot: Path, output_dir: Path, device: torch.device, minutes: float, steps: int | None, probe: dict[str, Any]
-) -> Path:
-    """Train the tiny preset on the train split; returns the checkpoint path.
+def undertrained_message(steps: int, val_iou: float | None) -> str:
+    """The one-line warning of a ``--train`` run too short or too poor to find the vehicles."""
+    score = "n/a" if val_iou is None else f"{val_iou:.2f}"
+    return (
+        f"the model is undertrained ({steps} steps, val IoU {score}): predictions may be empty; "
+        f"train longer with --steps {max(DEFAULT_STEPS, 2 * steps)} or drop --train to use the shipped checkpoint"
+    )
 
-    Without ``steps``, the count is ``minutes`` divided by the measured time of one step on ``probe``
-    (a collated batch of two samples), clamped to 5..:data:`MAX_STEPS`; ``minutes`` bounds the run either way.
-    """
+
+def validation_iou(validation: dict[str, dict[str, float]]) -> float | None:
+    """The best vehicle IoU of a run's final validation over its ``*/mask`` label sets (all when none)."""
+    scores = {name: values["iou"] for name, values in validation.items() if "iou" in values}
+    masked = [value for name, value in scores.items() if name.endswith("/mask")]
+    values = masked or list(scores.values())
+    return max(values) if values else None
+
+
+@dataclass
+class TrainedModel:
+    """What ``--train`` produced."""
+
+    checkpoint: Path
+    run_dir: Path
+    steps: int
+    val_iou: float | None
+
+    @property
+    def undertrained(self) -> bool:
+        return self.steps < UNDERTRAINED_STEPS or self.val_iou is None or self.val_iou < UNDERTRAINED_IOU
+
+
+def train_demo_model(dataroot: Path, runs_dir: Path, device: torch.device, steps: int) -> TrainedModel:
+    """Train the tiny preset from scratch on the train split for exactly ``steps`` steps of two samples,
+    in a new run folder under ``runs_dir``; prints a warning when the model comes out undertrained."""
     from polarbev.training import TrainConfig, train
 
-    if steps is None:
-        per_step = seconds_per_step(preset("tiny"), probe, device)
-        steps = max(5, min(MAX_STEPS, math.floor(0.85 * 60 * minutes / per_step)))
-        print(f"one training step takes {per_step:.2f} s on {device}: training {steps} steps")
+    if steps < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}")
+    run_dir = new_run_dir(runs_dir)
+    print(f"training the tiny preset for {steps} steps on {device} in {run_dir}")
     cfg = TrainConfig(
         dataroot=str(dataroot),
-        output_dir=str(output_dir),
+        output_dir=str(run_dir),
         version=VERSION,
         preset="tiny",
         steps=steps,
@@ -155,16 +205,18 @@ def train_demo_model(
         log_every=max(1, steps // 20),
         val_every=steps,
         checkpoint_every=steps,
-        max_minutes=minutes,
+        max_minutes=None,
         max_val_samples=2,
         device=str(device),
         progress=True,
     )
     result = train(cfg)
-    print(
-        f"trained {result['step']} steps in {result['elapsed_s']:.0f} s ({result['stopped']}); curves: {result['plot']}"
-    )
-    return Path(result["checkpoint"])
+    trained = TrainedModel(Path(result["checkpoint"]), run_dir, result["step"], validation_iou(result["validation"]))
+    score = "n/a" if trained.val_iou is None else f"{trained.val_iou:.3f}"
+    print(f"trained {trained.steps} steps in {result['elapsed_s']:.0f} s, val IoU {score}; curves: {result['plot']}")
+    if trained.undertrained:
+        print(undertrained_message(trained.steps, trained.val_iou))
+    return trained
 
 
 @torch.no_grad()
@@ -195,45 +247,79 @@ def demo_labels(config: Any) -> dict[str, tuple[Any, str]]:
     return {LABEL_SET: (config.bev, "mask")}
 
 
+def check_checkpoint(checkpoint: Path) -> None:
+    """Raise :class:`MissingCheckpointError` (one line, with what to do) when ``checkpoint`` is not a file."""
+    if checkpoint.is_file():
+        return
+    if checkpoint == SHIPPED_CHECKPOINT:
+        raise MissingCheckpointError(
+            f"the shipped demo checkpoint {checkpoint} is missing (a source checkout without it?): "
+            "run `polarbev demo --train` to train one, or pass --checkpoint PATH"
+        )
+    raise MissingCheckpointError(f"checkpoint not found: {checkpoint} (drop --checkpoint to use the shipped one)")
+
+
 @dataclass
 class DemoResult:
-    """What the demo produced: the figure, scores on the shown samples, inference speed."""
+    """What the demo produced: the figure, scores on the shown samples, inference speed.
+
+    ``trained`` is the ``--train`` run (None when a checkpoint was loaded)."""
 
     figure: Path
-    checkpoint: Path | None
+    checkpoint: Path
     iou: float
     pq: float
     fps: float
     device: str
     samples: int
     seconds: float
+    trained: TrainedModel | None = None
 
 
 def run_demo(
-    output: Path,
-    checkpoint: Path | None = None,
-    cache_dir: Path | None = None,
+    output: str | Path = "polarbev_demo.png",
+    checkpoint: str | Path = SHIPPED_CHECKPOINT,
+    cache_dir: str | Path | None = None,
     spec: DatasetSpec = DatasetSpec(),
-    train_minutes: float = 2.0,
-    steps: int | None = None,
+    train: bool = False,
+    steps: int = DEFAULT_STEPS,
     num_samples: int = 2,
     device_name: str = "auto",
     workers: int | None = None,
 ) -> DemoResult:
-    """Build or reuse the dataset, get a model, predict ``num_samples`` val samples, draw and score them."""
+    """Build or reuse the dataset, get a model, predict ``num_samples`` val samples, draw and score them.
+
+    Args:
+        output: the PNG to write (atomically).
+        checkpoint: the checkpoint to load; default the shipped one. Ignored with ``train``.
+        cache_dir: the cache root (default ``$POLARBEV_CACHE`` or ``~/.cache/polarbev``).
+        spec: the synthetic dataset.
+        train: train the tiny preset from scratch for ``steps`` steps instead of loading ``checkpoint``.
+        steps: training steps with ``train``.
+        num_samples: val samples to show and score.
+        device_name: ``auto`` (CUDA when available), ``cpu``, ``cuda``, ``cuda:1``, ...
+        workers: dataset rendering processes (default: the CPUs this process may use).
+
+    Raises:
+        MissingCheckpointError: ``checkpoint`` is not there (without ``train``).
+    """
     from polarbev.data import NuScenesBEV, collate
     from polarbev.training import load_model
     from polarbev.viz import QualitativeSample, qualitative_figure, save_figure
 
     started = time.perf_counter()
+    output, checkpoint = Path(output), Path(checkpoint)
+    if not train:
+        check_checkpoint(checkpoint)
     device = pick_device(device_name)
     root = cache_root(cache_dir)
-    dataroot = ensure_dataset(root, spec, workers or os.cpu_count() or 1)
-    if checkpoint is None:
-        config = preset("tiny")
-        train_set = NuScenesBEV(dataroot, VERSION, "train", image=config.image, label_sets=demo_labels(config))
-        probe = collate([train_set[0], train_set[1 % len(train_set)]])
-        checkpoint = train_demo_model(dataroot, root / "demo-runs" / spec.key, device, train_minutes, steps, probe)
+    dataroot = ensure_dataset(root, spec, workers or runtime.available_cpus())
+    trained = None
+    if train:
+        trained = train_demo_model(dataroot, root / "demo-runs" / spec.key, device, steps)
+        checkpoint = trained.checkpoint
+    else:
+        print(f"loading {'the shipped checkpoint ' if checkpoint == SHIPPED_CHECKPOINT else ''}{checkpoint}")
     model = load_model(checkpoint, device)
     config = model.config
     val_set = NuScenesBEV(dataroot, VERSION, "val", image=config.image, label_sets=demo_labels(config))
@@ -279,16 +365,30 @@ def run_demo(
         device=str(device),
         samples=len(rows),
         seconds=time.perf_counter() - started,
+        trained=trained,
     )
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     defaults = DatasetSpec()
     parser.add_argument("--output", default="polarbev_demo.png", help="the PNG to write (default: %(default)s)")
-    parser.add_argument("--checkpoint", help="a checkpoint of `polarbev train` (default: train the tiny preset first)")
+    model = parser.add_mutually_exclusive_group()
+    model.add_argument(
+        "--checkpoint",
+        help="a checkpoint of `polarbev train` to load (default: the shipped polarbev/assets/demo_tiny.pt)",
+    )
+    model.add_argument(
+        "--train",
+        action="store_true",
+        help="train the tiny preset from scratch on the synthetic train split instead of loading a checkpoint",
+    )
+    parser.add_argument(
+        "--steps",
+        type=int,
+        help=f"training steps of two samples with --train (default: {DEFAULT_STEPS}; fewer than "
+        f"{UNDERTRAINED_STEPS} leave the model undertrained)",
+    )
     parser.add_argument("--cache-dir", help="cache root (default: $POLARBEV_CACHE or ~/.cache/polarbev)")
-    parser.add_argument("--train-minutes", type=float, default=4.0, help="training time bound (default: %(default)s)")
-    parser.add_argument("--steps", type=int, help=f"training steps (default: as many as fit the time, <= {MAX_STEPS})")
     parser.add_argument("--samples", type=int, default=2, help="val samples to show and score (default: %(default)s)")
     parser.add_argument(
         "--scenes", type=int, default=defaults.scenes, help="synthetic scenes, 2..10 (default: %(default)s)"
@@ -301,26 +401,36 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--seed", type=int, default=defaults.seed, help="dataset seed (default: %(default)s)")
     parser.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:1, ... (default: %(default)s)")
-    parser.add_argument("--workers", type=int, help="dataset rendering processes (default: all CPUs)")
+    parser.add_argument("--workers", type=int, help="dataset rendering processes (default: all usable CPUs)")
 
 
 def run(args: argparse.Namespace) -> int:
     if args.scenes < 2:
-        raise SystemExit("polarbev demo needs --scenes >= 2 (one train and one val scene)")
-    result = run_demo(
-        output=Path(args.output),
-        checkpoint=Path(args.checkpoint) if args.checkpoint else None,
-        cache_dir=Path(args.cache_dir) if args.cache_dir else None,
-        spec=DatasetSpec(args.scenes, args.samples_per_scene, DatasetSpec().camera_size, args.seed),
-        train_minutes=args.train_minutes,
-        steps=args.steps,
-        num_samples=args.samples,
-        device_name=args.device,
-        workers=args.workers,
-    )
+        raise SystemExit("--scenes must be >= 2 (one train and one val scene)")
+    if args.steps is not None and not args.train:
+        raise SystemExit("--steps needs --train (without it the shipped checkpoint is used)")
+    if args.steps is not None and args.steps < 1:
+        raise SystemExit(f"--steps must be >= 1, got {args.steps}")
+    try:
+        result = run_demo(
+            output=Path(args.output),
+            checkpoint=Path(args.checkpoint) if args.checkpoint else SHIPPED_CHECKPOINT,
+            cache_dir=Path(args.cache_dir) if args.cache_dir else None,
+            spec=DatasetSpec(args.scenes, args.samples_per_scene, DatasetSpec().camera_size, args.seed),
+            train=args.train,
+            steps=DEFAULT_STEPS if args.steps is None else args.steps,
+            num_samples=args.samples,
+            device_name=args.device,
+            workers=args.workers,
+        )
+    except MissingCheckpointError as error:
+        raise SystemExit(str(error)) from None
     print(
         f"on {result.samples} val samples: vehicle IoU {result.iou:.3f}, PQ {result.pq:.3f}; "
         f"{result.fps:.1f} FPS (batch 1, {result.device}); checkpoint {result.checkpoint}"
     )
+    trained = result.trained
+    if trained is not None and result.iou < EMPTY_IOU:
+        print(undertrained_message(trained.steps, trained.val_iou))
     print(f"wrote {result.figure} ({result.seconds:.0f} s in all)")
     return 0

@@ -1,13 +1,47 @@
-"""``polarbev demo`` end to end on CPU with small settings: dataset, short training, figure, scores."""
+"""``polarbev demo`` on CPU with small settings: the shipped checkpoint by default, ``--train`` for a
+fixed number of steps in a run folder of its own, the figure and the scores."""
+
+import re
 
 import matplotlib.image as mpimg
 import numpy as np
 import pytest
 
+import polarbev.demo
+import polarbev.training
 from polarbev.cli import main
-from polarbev.demo import COMPLETE_MARKER, DatasetSpec, cache_root, spread_indices
+from polarbev.demo import (
+    COMPLETE_MARKER,
+    SHIPPED_CHECKPOINT,
+    DatasetSpec,
+    MissingCheckpointError,
+    cache_root,
+    new_run_dir,
+    run_demo,
+    spread_indices,
+    undertrained_message,
+)
+from polarbev.training import load_checkpoint
 
 pytestmark = pytest.mark.slow
+
+SPEC = DatasetSpec(scenes=2, samples_per_scene=2)
+SMALL = ["--scenes", "2", "--samples-per-scene", "2", "--device", "cpu", "--workers", "1"]
+SCORES = re.compile(r"on \d+ val samples: vehicle IoU [\d.]+, PQ [\d.]+")
+
+
+def demo_args(tmp_path, name="demo.png"):
+    return ["demo", "--cache-dir", str(tmp_path / "cache"), "--output", str(tmp_path / name), *SMALL]
+
+
+def error_of(args, capsys):
+    """The one-line message of a failing ``polarbev`` command (raised as SystemExit or printed by the CLI)."""
+    try:
+        status = main(args)
+    except SystemExit as exit_request:
+        return str(exit_request.code)
+    assert status != 0
+    return capsys.readouterr().err.strip()
 
 
 def test_cache_root_prefers_the_option_then_the_environment(monkeypatch, tmp_path):
@@ -22,26 +56,77 @@ def test_shown_samples_are_spread_over_the_split():
     assert spread_indices(1, 3) == [0] and spread_indices(5, 1) == [0]
 
 
-def test_demo_trains_predicts_and_draws_the_figure(tmp_path, capsys):
-    output = tmp_path / "demo.png"
-    args = ["demo", "--cache-dir", str(tmp_path / "cache"), "--output", str(output), "--device", "cpu"]
-    args += ["--scenes", "2", "--samples-per-scene", "2", "--steps", "2", "--samples", "2", "--workers", "1"]
-    assert main(args) == 0
-    printed = capsys.readouterr().out
-    assert "vehicle IoU" in printed and "PQ" in printed and "FPS" in printed
-    image = mpimg.imread(output)[..., :3]
+def test_the_package_ships_the_demo_checkpoint():
+    assert SHIPPED_CHECKPOINT.is_file(), f"{SHIPPED_CHECKPOINT} is part of the package"
+    state = load_checkpoint(SHIPPED_CHECKPOINT)
+    assert state["config"] and state["step"] >= 1
+
+
+def test_default_demo_loads_the_shipped_checkpoint_and_is_deterministic(tmp_path, capsys, monkeypatch):
+    def no_training(*args, **kwargs):
+        raise AssertionError("the default demo must not train")
+
+    monkeypatch.setattr(polarbev.training, "train", no_training)
+    assert main(demo_args(tmp_path)) == 0
+    first = capsys.readouterr().out
+    assert "writing a synthetic" in first and f"loading the shipped checkpoint {SHIPPED_CHECKPOINT}" in first
+    assert "vehicle IoU" in first and "PQ" in first and "FPS" in first and "undertrained" not in first
+    image = mpimg.imread(tmp_path / "demo.png")[..., :3]
     # Two samples of 2 x 6 panels: 18.4 x 4.55 inches each at 100 dpi (tiny preset: 64 x 128 images, 80 x 80 BEV).
     assert image.shape == (910, 1840, 3)
     assert image.std() > 0.1
     colours = np.unique((image * 255).astype(np.uint8).reshape(-1, 3), axis=0)
     assert len(colours) > 500, "camera views, maps and overlays should give many distinct colours"
+    assert (tmp_path / "cache" / "synthetic-demo" / SPEC.key / COMPLETE_MARKER).is_file()
+    assert not (tmp_path / "cache" / "demo-runs").exists()
 
-    spec = DatasetSpec(scenes=2, samples_per_scene=2)
-    dataroot = tmp_path / "cache" / "synthetic-demo" / spec.key
-    assert (dataroot / COMPLETE_MARKER).is_file()
-    checkpoint = tmp_path / "cache" / "demo-runs" / spec.key / "last.pt"
-    again = tmp_path / "again.png"
-    rerun = ["demo", "--cache-dir", str(tmp_path / "cache"), "--output", str(again), "--checkpoint", str(checkpoint)]
-    assert main([*rerun, "--scenes", "2", "--samples-per-scene", "2", "--samples", "1", "--device", "cpu"]) == 0
-    assert "reusing the synthetic dataset" in capsys.readouterr().out
-    assert mpimg.imread(again).shape[:2] == (455, 1840)
+    assert main(demo_args(tmp_path, "again.png")) == 0
+    second = capsys.readouterr().out
+    assert "reusing the synthetic dataset" in second
+    assert SCORES.search(first).group() == SCORES.search(second).group()
+
+
+def test_a_missing_shipped_checkpoint_is_a_one_line_error(tmp_path, monkeypatch, capsys):
+    missing = tmp_path / "assets" / "demo_tiny.pt"
+    monkeypatch.setattr(polarbev.demo, "SHIPPED_CHECKPOINT", missing)
+    message = error_of(demo_args(tmp_path), capsys)
+    assert "\n" not in message and str(missing) in message and "--train" in message and "--checkpoint" in message
+    assert not (tmp_path / "cache").exists(), "fails before writing the dataset"
+    with pytest.raises(MissingCheckpointError, match="checkpoint not found"):
+        run_demo(tmp_path / "x.png", checkpoint=tmp_path / "none.pt", cache_dir=tmp_path / "cache", spec=SPEC)
+
+
+def test_steps_needs_train_and_train_excludes_checkpoint(tmp_path, capsys):
+    assert "--steps needs --train" in error_of([*demo_args(tmp_path), "--steps", "3"], capsys)
+    with pytest.raises(SystemExit):
+        main([*demo_args(tmp_path), "--train", "--checkpoint", "x.pt"])
+    assert "not allowed with argument" in capsys.readouterr().err
+
+
+def test_train_runs_the_given_steps_in_a_run_folder_of_its_own(tmp_path, capsys):
+    for steps in (2, 1):
+        assert main([*demo_args(tmp_path, f"train{steps}.png"), "--train", "--steps", str(steps)]) == 0
+        printed = capsys.readouterr().out
+        assert f"the model is undertrained ({steps} steps, val IoU " in printed
+        assert "--steps 600 or drop --train to use the shipped checkpoint" in printed
+        assert "vehicle IoU" in printed and (tmp_path / f"train{steps}.png").is_file()
+    runs = sorted((tmp_path / "cache" / "demo-runs" / SPEC.key).iterdir())
+    assert len(runs) == 2, "two --train runs write two run folders"
+    assert sorted(load_checkpoint(run / "last.pt")["step"] for run in runs) == [1, 2]
+    for run in runs:
+        steps = load_checkpoint(run / "last.pt")["step"]
+        assert re.fullmatch(r"\d{8}-\d{6}-\d+(-\d+)?", run.name)
+        assert (run / "metrics.jsonl").is_file()
+        assert f'"step": {steps}' in (run / "metrics.jsonl").read_text()
+
+
+def test_run_folders_are_unique_within_one_process(tmp_path):
+    first, second = new_run_dir(tmp_path), new_run_dir(tmp_path)
+    assert first != second and first.is_dir() and second.is_dir()
+
+
+def test_the_undertrained_message_names_the_steps_the_score_and_the_ways_out():
+    assert undertrained_message(97, 0.0) == (
+        "the model is undertrained (97 steps, val IoU 0.00): predictions may be empty; "
+        "train longer with --steps 600 or drop --train to use the shipped checkpoint"
+    )
