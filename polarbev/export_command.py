@@ -24,18 +24,35 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     source = parser.add_mutually_exclusive_group()
     source.add_argument("--checkpoint", help="a checkpoint written by `polarbev train` (default: a fresh model)")
-    source.add_argument("--preset", default="default", choices=sorted(PRESETS), help="config of a fresh model")
+    source.add_argument(
+        "--preset", default="default", choices=sorted(PRESETS), help="config of a fresh model (default: %(default)s)"
+    )
     parser.add_argument("--output", default="polarbev.onnx", help="ONNX file to write (default: %(default)s)")
-    parser.add_argument("--exporter", default="dynamo", choices=("dynamo", "torchscript"), help="ONNX exporter")
-    parser.add_argument("--opset", type=int, default=DEFAULT_OPSET, help="ONNX opset >= 16 (default: %(default)s)")
-    parser.add_argument("--torch-export", metavar="PT2", help="also write a torch.export program (.pt2) here")
     parser.add_argument(
-        "--device", default="cpu", help="device of the torch.export trace (cuda: fused ops as custom ops)"
+        "--exporter", default="dynamo", choices=("dynamo", "torchscript"), help="ONNX exporter (default: %(default)s)"
+    )
+    parser.add_argument("--opset", type=int, default=DEFAULT_OPSET, help="ONNX opset >= 16 (default: %(default)s)")
+    parser.add_argument(
+        "--torch-export", metavar="PT2", help="also write a torch.export program (.pt2) here (default: none)"
+    )
+    parser.add_argument(
+        "--device",
+        default="cpu",
+        help="device of the torch.export trace (cuda: fused ops as custom ops) (default: %(default)s)",
     )
     parser.add_argument("--no-check", action="store_true", help="skip the onnxruntime-vs-PyTorch comparison")
 
 
+def stage(text: str) -> None:
+    """Announce a slow stage (seconds to minutes) before it starts."""
+    print(f"{text} ...", flush=True)
+
+
 def run(args: argparse.Namespace) -> int:
+    device = torch.device(args.device)
+    if args.torch_export and device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"--device {args.device} asked for, but CUDA is not available")
+    stage("importing the exporters")
     from polarbev.export import (
         OnnxPolarBEV,
         compare_onnx,
@@ -49,15 +66,19 @@ def run(args: argparse.Namespace) -> int:
     if args.checkpoint:
         from polarbev.training import load_model
 
+        stage(f"loading {args.checkpoint}")
         model = load_model(args.checkpoint)
     else:
         from polarbev.model import PolarBEV
 
+        stage(f"building a fresh {args.preset} model")
         model = PolarBEV(preset(args.preset)).eval()
+    stage(f"exporting ONNX ({args.exporter} exporter, opset {args.opset}) to {args.output}")
     path = export_onnx(model, args.output, opset=args.opset, exporter=args.exporter)
     print(f"wrote {path} (opset {args.opset}, {args.exporter} exporter), inputs {input_shapes(model.config)}")
     status = 0
     if not args.no_check:
+        stage("checking onnxruntime against PyTorch (batch 3)")
         report = compare_onnx(model, OnnxPolarBEV(path), *example_inputs(model.config, batch=3, seed=1))
         worst = max(value for key, value in report.items() if key.startswith("max_abs_"))
         print("onnxruntime vs PyTorch (batch 3): " + ", ".join(f"{key} {value:.3g}" for key, value in report.items()))
@@ -65,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"check FAILED: need max abs difference <= {CHECK_ATOL} and IoU >= {CHECK_MIN_IOU}")
             status = 1
     if args.torch_export:
-        device = torch.device(args.device)
+        stage(f"tracing torch.export on {device}")
         program = export_program(model.to(device), example_inputs(model.config, device=device))
         torch.export.save(program, args.torch_export)
         ops = sorted(custom_ops_in(program)) or "none (reference path)"

@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import os
 import time
+
+from polarbev.runtime import available_cpus
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -15,7 +16,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--width", type=int, default=1600, help="camera image width in pixels (default 1600)")
     parser.add_argument("--height", type=int, default=900, help="camera image height in pixels (default 900)")
     parser.add_argument(
-        "--workers", type=int, default=os.cpu_count() or 1, help="rendering processes (default: all CPUs)"
+        "--workers",
+        type=int,
+        default=available_cpus(),
+        help="rendering processes (default: %(default)s, the cores this process may use)",
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 

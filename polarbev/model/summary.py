@@ -28,9 +28,15 @@ def format_breakdown(parts: dict[str, int]) -> str:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--preset", default="default", choices=sorted(PRESETS), help="configuration preset")
-    parser.add_argument("--iterations", type=int, default=None, help="override the number of iterations T")
-    parser.add_argument("--cameras", type=int, default=None, help="override the number of cameras")
+    parser.add_argument(
+        "--preset", default="default", choices=sorted(PRESETS), help="configuration preset (default: %(default)s)"
+    )
+    parser.add_argument(
+        "--iterations", type=int, default=None, help="override the number of iterations T (default: the preset's)"
+    )
+    parser.add_argument(
+        "--cameras", type=int, default=None, help="override the number of cameras (default: the preset's)"
+    )
 
 
 def run(args: argparse.Namespace) -> int:

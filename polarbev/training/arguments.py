@@ -4,16 +4,52 @@ from __future__ import annotations
 
 import argparse
 import ast
+from collections.abc import Iterable
 from typing import Any
+
+from polarbev.runtime import default_loader_workers
 
 
 def add_data_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dataroot", required=True, help="nuScenes-format dataset folder (real or synthetic)")
-    parser.add_argument("--version", default="v1.0-trainval", help="dataset version folder, e.g. v1.0-mini")
-    parser.add_argument("--batch-size", type=int, default=2, help="samples per process and forward pass")
-    parser.add_argument("--workers", type=int, default=4, help="DataLoader worker processes")
-    parser.add_argument("--precision", choices=("fp32", "bf16", "fp16"), default="fp32", help="autocast precision")
-    parser.add_argument("--device", default="auto", help="auto (this rank's GPU, else CPU), cpu, cuda, cuda:1, ...")
+    parser.add_argument(
+        "--version",
+        default=None,
+        help="dataset version folder, e.g. v1.0-mini or v1.0-trainval (default: the one version folder the "
+        "dataroot holds)",
+    )
+    parser.add_argument(
+        "--batch-size", type=int, default=2, help="samples per process and forward pass (default: %(default)s)"
+    )
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=default_loader_workers(),
+        help="DataLoader worker processes; 0 loads in the main process (default: %(default)s, one per core "
+        "but one, at most 8)",
+    )
+    parser.add_argument(
+        "--precision",
+        choices=("fp32", "bf16", "fp16"),
+        default="fp32",
+        help="autocast precision (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--device",
+        default="auto",
+        help="auto (this rank's GPU, else the CPU), cpu, cuda, cuda:1, ... (default: %(default)s)",
+    )
+
+
+def unset_defaults(parser: argparse.ArgumentParser, dests: Iterable[str]) -> None:
+    """Make the options of ``dests`` default to None, so that ``args.DEST is None`` tells that the
+    option was not given; their help keeps showing the default they had (``%(default)s``)."""
+    dests = set(dests)
+    for action in parser._actions:
+        if action.dest in dests:
+            if action.help:
+                action.help = action.help.replace("%(default)s", str(action.default))
+            action.default = None
 
 
 def parse_value(text: str) -> Any:
@@ -31,6 +67,15 @@ def parse_overrides(items: list[str]) -> dict[str, dict[str, Any]]:
         key, separator, value = item.partition("=")
         section, dot, name = key.partition(".")
         if not separator or not dot or not name:
-            raise SystemExit(f"--set expects SECTION.FIELD=VALUE (e.g. model.num_iterations=3), got {item!r}")
+            raise ValueError(f"--set expects SECTION.FIELD=VALUE (e.g. model.num_iterations=3), got {item!r}")
         overrides.setdefault(section, {})[name] = parse_value(value)
     return overrides
+
+
+def format_overrides(overrides: dict[str, dict[str, Any]]) -> list[str]:
+    """The ``--set`` items of ``overrides``, the inverse of :func:`parse_overrides`."""
+    return [
+        f"{section}.{name}={value if isinstance(value, str) else repr(value)}"
+        for section, values in overrides.items()
+        for name, value in values.items()
+    ]

@@ -8,6 +8,7 @@ import logging
 from pathlib import Path
 
 from polarbev.atomic import atomic_write_text
+from polarbev.data.versions import resolve_version
 from polarbev.training.arguments import add_data_arguments
 from polarbev.training.checkpoint import load_model
 from polarbev.training.data import evaluation_batches
@@ -18,26 +19,41 @@ from polarbev.training.evaluation import evaluate, evaluation_label_sets, format
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_data_arguments(parser)
     parser.add_argument("--checkpoint", required=True, help="a checkpoint written by polarbev train")
-    parser.add_argument("--split", default="val")
-    parser.add_argument("--max-samples", type=int, default=None, help="score the first N samples only")
-    parser.add_argument("--output", default=None, help="JSON file for the scores (default: beside the checkpoint)")
+    parser.add_argument("--split", default="val", help="split to score (default: %(default)s)")
+    parser.add_argument("--max-samples", type=int, default=None, help="score the first N samples only (default: all)")
+    parser.add_argument(
+        "--output", default=None, help="JSON file for the scores (default: CHECKPOINT with suffix .eval.json)"
+    )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
 def evaluate_checkpoint(args: argparse.Namespace) -> dict[str, dict[str, float]]:
-    """Scores of ``args.checkpoint`` on ``args.split`` for every label set it can be scored on."""
-    from polarbev.data import NuScenesBEV
+    """Scores of ``args.checkpoint`` on ``args.split`` for every label set it can be scored on.
 
+    ``args.version`` None means the one version folder ``args.dataroot`` holds.
+    """
+    from nuscenes.nuscenes import NuScenes
+
+    from polarbev.data import NuScenesBEV
+    from polarbev.data.nuscenes_dataset import check_dataroot
+
+    version = resolve_version(args.dataroot, args.version)
+    check_dataroot(args.dataroot, version)
     context = init_distributed(args.device)
+    progress = context.is_main and not getattr(args, "no_progress", False)
     try:
         model = load_model(args.checkpoint, context.device)
         label_sets = evaluation_label_sets(model.config)
-        dataset = NuScenesBEV(args.dataroot, args.version, args.split, image=model.config.image, label_sets=label_sets)
+        nusc = NuScenes(version=version, dataroot=str(args.dataroot), verbose=progress)
+        dataset = NuScenesBEV(
+            args.dataroot, version, args.split, image=model.config.image, label_sets=label_sets, nusc=nusc
+        )
         if args.max_samples is not None:
             from torch.utils.data import Subset
 
             dataset = Subset(dataset, range(min(args.max_samples, len(dataset))))
         batches = evaluation_batches(dataset, context, args.batch_size, args.workers)
-        results = evaluate(model, batches, label_sets, context.device, args.precision)
+        results = evaluate(model, batches, label_sets, context.device, args.precision, progress=progress)
         if context.is_main:
             output = Path(args.output) if args.output else Path(args.checkpoint).with_suffix(".eval.json")
             record = {

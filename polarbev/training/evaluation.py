@@ -6,6 +6,7 @@ import contextlib
 from collections.abc import Iterable, Mapping
 
 import torch
+from tqdm.auto import tqdm
 
 from polarbev.config import SETTING1, SETTING2, BEVGridConfig, PolarBEVConfig, VisibilityMode
 from polarbev.metrics import IoUMetric, PanopticMetric
@@ -61,17 +62,23 @@ def evaluate(
     label_sets: LabelSets,
     device: torch.device,
     precision: str = "fp32",
+    progress: bool = False,
 ) -> dict[str, dict[str, float]]:
     """Score ``model`` on every batch (collated samples whose ``targets`` hold each label set).
 
     Counters are pooled over the batches and, under ``torch.distributed``, over the ranks (every
-    rank must call this). Returns ``{label_set: {"iou", "pq", "sq", "rq", "tp", ...}}``.
+    rank must call this). ``progress`` shows a progress bar over the batches (turn it on for one
+    rank only). Returns ``{label_set: {"iou", "pq", "sq", "rq", "tp", ...}}``.
     """
     was_training = model.training
     model.eval()
     iou = {name: IoUMetric() for name in label_sets}
     panoptic = {name: PanopticMetric() for name in label_sets}
-    for batch in batches:
+    try:
+        total = len(batches)  # type: ignore[arg-type]
+    except TypeError:
+        total = None
+    for batch in tqdm(batches, desc="eval", total=total, unit="batch", leave=False, disable=not progress):
         batch = move_batch(batch, device)
         with autocast(device, precision):
             outputs = model(batch["images"], batch["lidar2img"])

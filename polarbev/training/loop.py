@@ -165,7 +165,7 @@ class Trainer:
         self.output_dir = Path(cfg.output_dir)
         resume_state = load_checkpoint(cfg.resume) if cfg.resume else None
         if resume_state:
-            check_resumable(cfg, resume_state["train"])
+            check_resumable(cfg, resume_state)
         self.model_config = (
             PolarBEVConfig.from_dict(resume_state["config"]) if resume_state else build_model_config(cfg)
         )
@@ -308,7 +308,8 @@ class Trainer:
         batches = evaluation_batches(self.val_set, self.context, self.cfg.batch_size, self.cfg.num_workers)
         if not self.context.distributed:
             batches = itertools.takewhile(lambda _: not self.stop.requested, batches)
-        results = evaluate(self.model, batches, self.label_sets, self.device, self.cfg.precision)
+        progress = self.cfg.progress and self.context.is_main
+        results = evaluate(self.model, batches, self.label_sets, self.device, self.cfg.precision, progress=progress)
         if self.stop.requested and not self.context.distributed:
             return None
         self.last_validation, self.validated_step = results, self.position.step
@@ -423,10 +424,18 @@ class Trainer:
         return Path(plot_training_curves(rows, self.output_dir / "training_curves.png", keys=keys))
 
 
-def check_resumable(cfg: TrainConfig, checkpoint_train: dict[str, Any]) -> None:
-    """Raise ``ValueError`` naming every :data:`RESUME_FIXED_FIELDS` field in which ``cfg`` differs
-    from the run that wrote the checkpoint (its ``train`` dict); such a run would not continue it."""
-    current = cfg.to_dict()
+TRAINING_STATE = ("train", "criterion", "optimizer", "scheduler", "scaler", "positions", "rng")
+"""Checkpoint fields a resume needs besides the model (a slim, weights-only checkpoint lacks them)."""
+
+
+def check_resumable(cfg: TrainConfig, state: dict[str, Any]) -> None:
+    """Raise ``ValueError`` if the checkpoint ``state`` cannot continue the run ``cfg``: it lacks the
+    training state, or ``cfg`` differs from the run that wrote it in a :data:`RESUME_FIXED_FIELDS` field
+    (every such field is named)."""
+    missing = [key for key in TRAINING_STATE if key not in state]
+    if missing:
+        raise ValueError(f"{cfg.resume} cannot be resumed: it lacks the training state {missing} (weights only?)")
+    checkpoint_train, current = state["train"], cfg.to_dict()
     changed = [name for name in RESUME_FIXED_FIELDS if checkpoint_train.get(name, current[name]) != current[name]]
     if changed:
         was = ", ".join(f"{name}={checkpoint_train[name]!r}" for name in changed)

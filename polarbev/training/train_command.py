@@ -3,93 +3,236 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
+import os
+from typing import Any
 
 from polarbev.config import PRESETS
-from polarbev.training.arguments import add_data_arguments, parse_overrides
-from polarbev.training.config import TrainConfig
-from polarbev.training.evaluation import format_results
-from polarbev.training.loop import train
+from polarbev.data.versions import resolve_version
+from polarbev.training.arguments import add_data_arguments, format_overrides, parse_overrides, unset_defaults
+from polarbev.training.config import RESUME_FIXED_FIELDS, TrainConfig
+
+DEFAULTS: dict[str, Any] = {
+    field.name: field.default if field.default is not dataclasses.MISSING else field.default_factory()
+    for field in dataclasses.fields(TrainConfig)
+    if field.default is not dataclasses.MISSING or field.default_factory is not dataclasses.MISSING
+}
+"""The TrainConfig defaults: the defaults of the options a resumed run otherwise takes from its checkpoint."""
+
+CUDA_GLOBAL_BATCH = 16
+"""The paper's samples per optimiser step, the default of ``--global-batch`` on CUDA devices."""
+
+OPTIONS = {
+    "train_split": "--train-split",
+    "preset": "--preset",
+    "overrides": "--set",
+    "visibility": "--visibility",
+    "steps": "--steps",
+    "batch_size": "--batch-size",
+    "global_batch": "--global-batch",
+    "max_lr": "--max-lr",
+    "weight_decay": "--weight-decay",
+    "grad_clip": "--grad-clip",
+    "precision": "--precision",
+    "seed": "--seed",
+}
+"""TrainConfig field -> option, for the fields of RESUME_FIXED_FIELDS (the option's dest is the field's name)."""
+assert set(OPTIONS) == set(RESUME_FIXED_FIELDS), "every field a resume must keep needs its option here"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_data_arguments(parser)
     parser.add_argument("--output-dir", required=True, help="checkpoints, metrics.jsonl and training_curves.png")
-    parser.add_argument("--train-split", default="train")
-    parser.add_argument("--val-split", default="val")
-    parser.add_argument("--preset", default="default", choices=sorted(PRESETS), help="model configuration preset")
+    parser.add_argument(
+        "--train-split", default=DEFAULTS["train_split"], help="split to train on (default: %(default)s)"
+    )
+    parser.add_argument(
+        "--val-split", default=DEFAULTS["val_split"], help="split to validate on (default: %(default)s)"
+    )
+    parser.add_argument(
+        "--preset",
+        default=DEFAULTS["preset"],
+        choices=sorted(PRESETS),
+        help="model configuration preset (default: %(default)s)",
+    )
     parser.add_argument(
         "--set",
         dest="overrides",
         action="append",
-        default=[],
         metavar="SECTION.FIELD=VALUE",
-        help="override a preset field, e.g. --set model.num_iterations=3 (repeatable)",
+        help="override a preset field, e.g. --set model.num_iterations=3 (repeatable; default: none)",
     )
     parser.add_argument(
         "--visibility",
         choices=("mask", "keep", "ignore"),
-        default="mask",
-        help="training labels: drop (mask), keep, or ignore vehicles of visibility 1",
+        default=DEFAULTS["visibility"],
+        help="training labels: drop (mask), keep, or ignore vehicles of visibility 1 (default: %(default)s)",
     )
-    parser.add_argument("--steps", type=int, default=30_000, help="optimiser steps")
+    parser.add_argument("--steps", type=int, default=DEFAULTS["steps"], help="optimiser steps (default: %(default)s)")
     parser.add_argument(
         "--global-batch",
         type=int,
-        default=16,
-        help="samples per optimiser step over all processes (gradient accumulation); 0 = no accumulation",
+        help=f"samples per optimiser step over all processes, by gradient accumulation; 0 = no accumulation "
+        f"(batch size x processes) (default: {CUDA_GLOBAL_BATCH}, the paper's, on CUDA devices; 0 on the CPU)",
     )
-    parser.add_argument("--max-lr", type=float, default=4e-3)
-    parser.add_argument("--weight-decay", type=float, default=1e-7)
-    parser.add_argument("--grad-clip", type=float, default=5.0)
-    parser.add_argument("--log-every", type=int, default=10)
-    parser.add_argument("--val-every", type=int, default=1000)
-    parser.add_argument("--checkpoint-every", type=int, default=1000)
-    parser.add_argument("--max-val-samples", type=int, default=None, help="validate on the first N samples only")
-    parser.add_argument("--max-minutes", type=float, default=None, help="stop and save after this wall time")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--resume", default=None, help="checkpoint to continue from exactly")
+    parser.add_argument(
+        "--max-lr", type=float, default=DEFAULTS["max_lr"], help="peak one-cycle learning rate (default: %(default)s)"
+    )
+    parser.add_argument(
+        "--weight-decay", type=float, default=DEFAULTS["weight_decay"], help="AdamW weight decay (default: %(default)s)"
+    )
+    parser.add_argument(
+        "--grad-clip",
+        type=float,
+        default=DEFAULTS["grad_clip"],
+        help="gradient norm clipping threshold (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--log-every",
+        type=int,
+        default=DEFAULTS["log_every"],
+        help="steps between metrics.jsonl rows, and loss checks for NaN/inf (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--val-every", type=int, default=DEFAULTS["val_every"], help="steps between validations (default: %(default)s)"
+    )
+    parser.add_argument(
+        "--checkpoint-every",
+        type=int,
+        default=DEFAULTS["checkpoint_every"],
+        help="steps between writes of OUTPUT_DIR/last.pt (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--max-val-samples", type=int, default=None, help="validate on the first N samples only (default: all)"
+    )
+    parser.add_argument(
+        "--max-minutes", type=float, default=None, help="stop and save after this wall time (default: no limit)"
+    )
+    parser.add_argument(
+        "--seed",
+        type=int,
+        default=DEFAULTS["seed"],
+        help="seed of the weights and the data order (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--resume",
+        default=None,
+        metavar="CHECKPOINT",
+        help="checkpoint to continue from exactly; options left out that fix the run (preset, --set, batch sizes, "
+        "schedule, precision, seed, ...) come from it (default: a new run)",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    unset_defaults(parser, RESUME_FIXED_FIELDS)
+
+
+def _given(args: argparse.Namespace) -> dict[str, Any]:
+    """The RESUME_FIXED_FIELDS values given on the command line, as TrainConfig fields."""
+    given = {name: getattr(args, name) for name in RESUME_FIXED_FIELDS if getattr(args, name, None) is not None}
+    if "overrides" in given:
+        given["overrides"] = parse_overrides(given["overrides"])
+    if "global_batch" in given:
+        given["global_batch"] = given["global_batch"] or None
+    return given
+
+
+def _as_options(name: str, value: Any) -> str:
+    """A TrainConfig field's value as the command line gives it, e.g. ``--batch-size 2``."""
+    if name == "overrides":
+        return " ".join(f"--set {item}" for item in format_overrides(value)) or "no --set"
+    if name == "global_batch" and value is None:
+        value = 0
+    return f"{OPTIONS[name]} {value}"
+
+
+def resumed_fields(checkpoint: str, given: dict[str, Any]) -> dict[str, Any]:
+    """The RESUME_FIXED_FIELDS values of the run that wrote ``checkpoint``.
+
+    Raises:
+        ValueError: the checkpoint holds no training configuration, or ``given`` (fields given on
+            the command line) contradicts it; the message names each contradicting option.
+    """
+    from polarbev.training.checkpoint import load_checkpoint
+
+    saved = load_checkpoint(checkpoint).get("train")
+    if not isinstance(saved, dict) or not set(RESUME_FIXED_FIELDS) <= set(saved):
+        raise ValueError(f"--resume {checkpoint}: the checkpoint holds no training state of `polarbev train`")
+    differ = [name for name in RESUME_FIXED_FIELDS if name in given and given[name] != saved[name]]
+    if differ:
+        used = " ".join(_as_options(name, saved[name]) for name in differ)
+        got = " ".join(_as_options(name, given[name]) for name in differ)
+        raise ValueError(
+            f"--resume {checkpoint}: the checkpoint's run used {used}; got {got} (leave them out to continue as it was)"
+        )
+    return {name: saved[name] for name in RESUME_FIXED_FIELDS}
+
+
+def default_global_batch(device: str) -> int | None:
+    """``--global-batch``'s default: the paper's 16 where ``device`` (as ``--device`` names it) is a
+    CUDA device, None (no gradient accumulation) on the CPU, where small steps add up slowly."""
+    from polarbev.training.distributed import pick_device
+
+    on_cuda = pick_device(device, int(os.environ.get("LOCAL_RANK", "0"))).type == "cuda"
+    return CUDA_GLOBAL_BATCH if on_cuda else None
 
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
+    """The run's TrainConfig: the options given; for those left out, the ``--resume`` checkpoint's
+    values of RESUME_FIXED_FIELDS, else the defaults (``--global-batch``: :func:`default_global_batch`).
+
+    Raises:
+        ValueError: an option contradicts the ``--resume`` checkpoint, or the dataroot holds no
+            unambiguous version folder (see :func:`polarbev.data.versions.resolve_version`).
+        FileNotFoundError: the dataroot, the version folder or the checkpoint is missing.
+    """
+    version = resolve_version(args.dataroot, args.version)
+    given = _given(args)
+    if args.resume:
+        fixed = resumed_fields(args.resume, given)
+    else:
+        fixed = {name: DEFAULTS[name] for name in RESUME_FIXED_FIELDS} | given
+        if "global_batch" not in given:
+            fixed["global_batch"] = default_global_batch(args.device)
     return TrainConfig(
         dataroot=args.dataroot,
         output_dir=args.output_dir,
-        version=args.version,
-        train_split=args.train_split,
+        version=version,
         val_split=args.val_split,
-        preset=args.preset,
-        overrides=parse_overrides(args.overrides),
-        visibility=args.visibility,
-        steps=args.steps,
-        batch_size=args.batch_size,
-        global_batch=args.global_batch or None,
-        max_lr=args.max_lr,
-        weight_decay=args.weight_decay,
-        grad_clip=args.grad_clip,
-        precision=args.precision,
         num_workers=args.workers,
         log_every=args.log_every,
         val_every=args.val_every,
         checkpoint_every=args.checkpoint_every,
         max_minutes=args.max_minutes,
         max_val_samples=args.max_val_samples,
-        seed=args.seed,
         resume=args.resume,
         device=args.device,
         progress=not args.no_progress,
+        **fixed,
     )
 
 
 def run(args: argparse.Namespace) -> int:
+    """Train; the exit status is 0, or 130 (as for Ctrl-C) when Ctrl-C stopped the run after saving it."""
+    from polarbev.cli import INTERRUPTED_STATUS
+    from polarbev.data.nuscenes_dataset import check_dataroot
+    from polarbev.training.evaluation import format_results
+    from polarbev.training.loop import train
+
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    try:
-        result = train(config_from_args(args))
-    except KeyboardInterrupt:
-        return 130
+    cfg = config_from_args(args)
+    check_dataroot(cfg.dataroot, cfg.version)
+    main_rank = os.environ.get("RANK", "0") == "0"
+    if main_rank and args.global_batch is None and not args.resume and cfg.global_batch is None:
+        per_pass = cfg.batch_size * int(os.environ.get("WORLD_SIZE", "1"))
+        print(
+            f"training on the CPU: global batch {per_pass} (no gradient accumulation); the paper's recipe is "
+            f"--global-batch {CUDA_GLOBAL_BATCH}",
+            flush=True,
+        )
+    result = train(cfg)
     if result["checkpoint"]:
-        print(format_results(result["validation"]))
+        if result["validation"]:
+            print(format_results(result["validation"]))
         print(json.dumps({key: value for key, value in result.items() if key != "validation"}, indent=2))
-    return 0
+    return INTERRUPTED_STATUS if result["stopped"] == "interrupted" else 0
