@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import argparse
 
-import torch
-
 from polarbev.training.checkpoint import load_checkpoint, save_checkpoint
 
 KEPT = ("config", "train", "step", "validation")
@@ -21,9 +19,7 @@ KEPT = ("config", "train", "step", "validation")
 
 def slim(source: str, target: str) -> None:
     state = load_checkpoint(source)
-    weights = {
-        name: value.half() if value.is_floating_point() else value for name, value in state["model"].items()
-    }
+    weights = {name: value.half() if value.is_floating_point() else value for name, value in state["model"].items()}
     save_checkpoint(target, {**{key: state[key] for key in KEPT if key in state}, "model": weights})
 
 
