@@ -323,3 +323,14 @@ def test_a_real_process_exits_2_with_one_stderr_line(tmp_path: Path) -> None:
     assert len(done.stderr.splitlines()) == 1, done.stderr
     assert done.stderr.startswith(f"polarbev eval: error: {checkpoint} is not a readable polarbev checkpoint")
     assert "Traceback" not in done.stderr
+
+
+def test_every_field_a_resume_must_keep_has_its_option():
+    from polarbev.training import train_command
+    from polarbev.training.config import RESUME_FIXED_FIELDS
+
+    assert set(train_command.OPTIONS) == set(RESUME_FIXED_FIELDS)
+    parser = cli.build_parser("train")
+    train_parser = next(action for action in parser._actions if action.dest == "command").choices["train"]
+    options = {option for action in train_parser._actions for option in action.option_strings}
+    assert set(train_command.OPTIONS.values()) <= options

@@ -39,7 +39,6 @@ OPTIONS = {
     "seed": "--seed",
 }
 """TrainConfig field -> option, for the fields of RESUME_FIXED_FIELDS (the option's dest is the field's name)."""
-assert set(OPTIONS) == set(RESUME_FIXED_FIELDS), "every field a resume must keep needs its option here"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
