@@ -12,7 +12,7 @@ from dataclasses import asdict
 
 import pytest
 
-from polarbev.demo import COMPLETE_MARKER, SHIPPED_CHECKPOINT, VERSION, WAITING_MESSAGE, DatasetSpec, ensure_dataset
+from polarbev.demo import COMPLETE_MARKER, VERSION, WAITING_MESSAGE, DatasetSpec, ensure_dataset
 from polarbev.filelock import file_lock
 
 pytestmark = pytest.mark.slow
@@ -50,7 +50,6 @@ def test_a_second_writer_waits_for_the_lock_and_never_deletes_the_holders_folder
     assert "reusing the synthetic dataset" in capsys.readouterr().out
 
 
-@pytest.mark.skipif(not SHIPPED_CHECKPOINT.is_file(), reason="needs the shipped demo checkpoint")
 def test_two_demos_started_together_on_one_fresh_cache(tmp_path):
     cache = tmp_path / "cache"
     command = [sys.executable, "-m", "polarbev", "demo", "--cache-dir", str(cache), "--device", "cpu"]
