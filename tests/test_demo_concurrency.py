@@ -37,10 +37,15 @@ def test_a_second_writer_waits_for_the_lock_and_never_deletes_the_holders_folder
     thread = threading.Thread(target=ensure_dataset, args=(tmp_path, SPEC, 1, False))
     with file_lock(tmp_path / "synthetic-demo" / f"{SPEC.key}.lock"):
         thread.start()
-        time.sleep(1.0)
+        waiting, deadline = WAITING_MESSAGE.format(pid=os.getpid()), time.monotonic() + 120
+        printed = ""
+        while waiting not in printed and time.monotonic() < deadline:  # the first call imports the generator
+            time.sleep(0.1)
+            printed += capsys.readouterr().out
+        assert waiting in printed
+        time.sleep(0.5)
         assert thread.is_alive(), "waits while the lock is held"
         assert (dataroot / "half-written").is_file(), "the holder's folder stays untouched"
-        assert WAITING_MESSAGE.format(pid=os.getpid()) in capsys.readouterr().out
     thread.join(timeout=120)
     assert not thread.is_alive()
     assert not (dataroot / "half-written").exists(), "the folder left incomplete is written again"
