@@ -411,20 +411,17 @@ def run(args: argparse.Namespace) -> int:
         raise SystemExit("--steps needs --train (without it the shipped checkpoint is used)")
     if args.steps is not None and args.steps < 1:
         raise SystemExit(f"--steps must be >= 1, got {args.steps}")
-    try:
-        result = run_demo(
-            output=Path(args.output),
-            checkpoint=Path(args.checkpoint) if args.checkpoint else SHIPPED_CHECKPOINT,
-            cache_dir=Path(args.cache_dir) if args.cache_dir else None,
-            spec=DatasetSpec(args.scenes, args.samples_per_scene, DatasetSpec().camera_size, args.seed),
-            train=args.train,
-            steps=DEFAULT_STEPS if args.steps is None else args.steps,
-            num_samples=args.samples,
-            device_name=args.device,
-            workers=args.workers,
-        )
-    except MissingCheckpointError as error:
-        raise SystemExit(str(error)) from None
+    result = run_demo(
+        output=Path(args.output),
+        checkpoint=Path(args.checkpoint) if args.checkpoint else SHIPPED_CHECKPOINT,
+        cache_dir=Path(args.cache_dir) if args.cache_dir else None,
+        spec=DatasetSpec(args.scenes, args.samples_per_scene, DatasetSpec().camera_size, args.seed),
+        train=args.train,
+        steps=DEFAULT_STEPS if args.steps is None else args.steps,
+        num_samples=args.samples,
+        device_name=args.device,
+        workers=args.workers,
+    )
     print(
         f"on {result.samples} val samples: vehicle IoU {result.iou:.3f}, PQ {result.pq:.3f}; "
         f"{result.fps:.1f} FPS (batch 1, {result.device}); checkpoint {result.checkpoint}"

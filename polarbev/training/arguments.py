@@ -4,10 +4,14 @@ from __future__ import annotations
 
 import argparse
 import ast
-from collections.abc import Iterable
 from typing import Any
 
 from polarbev.runtime import default_loader_workers
+
+BATCH_SIZE = 2
+PRECISION = "fp32"
+"""Defaults of ``--batch-size`` and ``--precision``, written into the help text: ``polarbev train``
+replaces the defaults of the options a resume takes from its checkpoint with None."""
 
 
 def add_data_arguments(parser: argparse.ArgumentParser) -> None:
@@ -19,7 +23,10 @@ def add_data_arguments(parser: argparse.ArgumentParser) -> None:
         "dataroot holds)",
     )
     parser.add_argument(
-        "--batch-size", type=int, default=2, help="samples per process and forward pass (default: %(default)s)"
+        "--batch-size",
+        type=int,
+        default=BATCH_SIZE,
+        help=f"samples per process and forward pass (default: {BATCH_SIZE})",
     )
     parser.add_argument(
         "--workers",
@@ -31,25 +38,14 @@ def add_data_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--precision",
         choices=("fp32", "bf16", "fp16"),
-        default="fp32",
-        help="autocast precision (default: %(default)s)",
+        default=PRECISION,
+        help=f"autocast precision (default: {PRECISION})",
     )
     parser.add_argument(
         "--device",
         default="auto",
         help="auto (this rank's GPU, else the CPU), cpu, cuda, cuda:1, ... (default: %(default)s)",
     )
-
-
-def unset_defaults(parser: argparse.ArgumentParser, dests: Iterable[str]) -> None:
-    """Make the options of ``dests`` default to None, so that ``args.DEST is None`` tells that the
-    option was not given; their help keeps showing the default they had (``%(default)s``)."""
-    dests = set(dests)
-    for action in parser._actions:
-        if action.dest in dests:
-            if action.help:
-                action.help = action.help.replace("%(default)s", str(action.default))
-            action.default = None
 
 
 def parse_value(text: str) -> Any:

@@ -11,7 +11,7 @@ from typing import Any
 
 from polarbev.config import PRESETS
 from polarbev.data.versions import resolve_version
-from polarbev.training.arguments import add_data_arguments, format_overrides, parse_overrides, unset_defaults
+from polarbev.training.arguments import add_data_arguments, format_overrides, parse_overrides
 from polarbev.training.config import RESUME_FIXED_FIELDS, TrainConfig
 
 DEFAULTS: dict[str, Any] = {
@@ -44,17 +44,14 @@ OPTIONS = {
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_data_arguments(parser)
     parser.add_argument("--output-dir", required=True, help="checkpoints, metrics.jsonl and training_curves.png")
-    parser.add_argument(
-        "--train-split", default=DEFAULTS["train_split"], help="split to train on (default: %(default)s)"
-    )
+    parser.add_argument("--train-split", help=f"split to train on (default: {DEFAULTS['train_split']})")
     parser.add_argument(
         "--val-split", default=DEFAULTS["val_split"], help="split to validate on (default: %(default)s)"
     )
     parser.add_argument(
         "--preset",
-        default=DEFAULTS["preset"],
         choices=sorted(PRESETS),
-        help="model configuration preset (default: %(default)s)",
+        help=f"model configuration preset (default: {DEFAULTS['preset']})",
     )
     parser.add_argument(
         "--set",
@@ -66,27 +63,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--visibility",
         choices=("mask", "keep", "ignore"),
-        default=DEFAULTS["visibility"],
-        help="training labels: drop (mask), keep, or ignore vehicles of visibility 1 (default: %(default)s)",
+        help="training labels: drop (mask), keep, or ignore vehicles of visibility 1 "
+        f"(default: {DEFAULTS['visibility']})",
     )
-    parser.add_argument("--steps", type=int, default=DEFAULTS["steps"], help="optimiser steps (default: %(default)s)")
+    parser.add_argument("--steps", type=int, help=f"optimiser steps (default: {DEFAULTS['steps']})")
     parser.add_argument(
         "--global-batch",
         type=int,
         help=f"samples per optimiser step over all processes, by gradient accumulation; 0 = no accumulation "
         f"(batch size x processes) (default: {CUDA_GLOBAL_BATCH}, the paper's, on CUDA devices; 0 on the CPU)",
     )
-    parser.add_argument(
-        "--max-lr", type=float, default=DEFAULTS["max_lr"], help="peak one-cycle learning rate (default: %(default)s)"
-    )
-    parser.add_argument(
-        "--weight-decay", type=float, default=DEFAULTS["weight_decay"], help="AdamW weight decay (default: %(default)s)"
-    )
+    parser.add_argument("--max-lr", type=float, help=f"peak one-cycle learning rate (default: {DEFAULTS['max_lr']})")
+    parser.add_argument("--weight-decay", type=float, help=f"AdamW weight decay (default: {DEFAULTS['weight_decay']})")
     parser.add_argument(
         "--grad-clip",
         type=float,
-        default=DEFAULTS["grad_clip"],
-        help="gradient norm clipping threshold (default: %(default)s)",
+        help=f"gradient norm clipping threshold (default: {DEFAULTS['grad_clip']})",
     )
     parser.add_argument(
         "--log-every",
@@ -112,8 +104,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--seed",
         type=int,
-        default=DEFAULTS["seed"],
-        help="seed of the weights and the data order (default: %(default)s)",
+        help=f"seed of the weights and the data order (default: {DEFAULTS['seed']})",
     )
     parser.add_argument(
         "--resume",
@@ -123,7 +114,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "schedule, precision, seed, ...) come from it (default: a new run)",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    unset_defaults(parser, RESUME_FIXED_FIELDS)
+    parser.set_defaults(**dict.fromkeys(RESUME_FIXED_FIELDS))  # None: not given (a resume takes the checkpoint's)
 
 
 def _given(args: argparse.Namespace) -> dict[str, Any]:
