@@ -110,28 +110,60 @@ class PolarBEV(nn.Module):
         features = self.image_encoder(images.flatten(0, 1))
         return features.permute(0, 2, 3, 1).reshape(batch, cameras, *features.shape[-2:], features.shape[1])
 
-    def forward(self, images: torch.Tensor, lidar2img: torch.Tensor) -> dict[str, object]:
-        stem = self.image_encoder.stem[0].weight  # the first layer the images meet
-        check_inputs(images, lidar2img, self.config, stem.dtype, stem.device)
-        batch = images.shape[0]
-        image_size = (self.config.image.height, self.config.image.width)
-        z_range = self.config.model.z_range
-        features = self.encode_images(images).contiguous()
+    def initial_queries(self, batch: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The input-independent start of the sampling iterations for ``batch`` samples.
+
+        Returns positional queries (P, C), content (B, C, A, R) (a broadcast view) and the initial
+        height logits (B, P) float32.
+        """
         positional, content_cells = self.queries()
         content = content_cells.t().reshape(1, -1, *self.grid_shape).expand(batch, -1, -1, -1)
         height_logit = self.surface(positional).float().unsqueeze(0).expand(batch, -1)
+        return positional, content, height_logit
+
+    def iterate(
+        self,
+        features: torch.Tensor,
+        lidar2img: torch.Tensor,
+        start: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
+        auxiliary: bool = True,
+    ) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor]]:
+        """The T sampling iterations from ``start`` (:meth:`initial_queries`).
+
+        ``features`` (B, N, Hf, Wf, C) channels-last, ``lidar2img`` (B, N, 4, 4). Returns the content
+        (B, C, A, R) after the last iteration, the heights (B, T, A, R) metres each iteration sampled
+        at, and the auxiliary heads' Cartesian logits (B, 2, X, Y) after iterations 1..T-1 (an empty
+        list unless the model has auxiliary heads and ``auxiliary``).
+        """
+        positional, content, height_logit = start
+        batch = features.shape[0]
+        image_size = (self.config.image.height, self.config.image.width)
         heights = []
-        auxiliary = []
+        maps = []
         for index, iteration in enumerate(self.iterations):
             content, height_logit, sampled_at = iteration(
-                features, lidar2img, self.cells, positional, content, height_logit, z_range, image_size
+                features,
+                lidar2img,
+                self.cells,
+                positional,
+                content,
+                height_logit,
+                self.config.model.z_range,
+                image_size,
             )
             heights.append(sampled_at.reshape(batch, *self.grid_shape))
-            if index < len(self.auxiliary_heads):
-                auxiliary.append(self.to_cartesian(self.auxiliary_heads[index](content)))
+            if auxiliary and index < len(self.auxiliary_heads):
+                maps.append(self.to_cartesian(self.auxiliary_heads[index](content)))
+        return content, torch.stack(heights, dim=1), maps
+
+    def forward(self, images: torch.Tensor, lidar2img: torch.Tensor) -> dict[str, object]:
+        stem = self.image_encoder.stem[0].weight  # the first layer the images meet
+        check_inputs(images, lidar2img, self.config, stem.dtype, stem.device)
+        features = self.encode_images(images).contiguous()
+        content, heights, auxiliary = self.iterate(features, lidar2img, self.initial_queries(images.shape[0]))
         polar = self.heads(self.bev_encoder(content))
         outputs: dict[str, object] = {name: self.to_cartesian(value) for name, value in polar.items()}
         outputs["aux_segmentation"] = auxiliary
         outputs["polar"] = polar
-        outputs["heights"] = torch.stack(heights, dim=1)
+        outputs["heights"] = heights
         return outputs

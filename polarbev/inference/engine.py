@@ -1,0 +1,225 @@
+"""The inference engine: a rewritten copy of a PolarBEV model for fast fixed-shape inference."""
+
+from __future__ import annotations
+
+import copy
+import logging
+from collections.abc import Callable
+
+import torch
+from torch import nn
+
+from polarbev.inference.folding import fold_batchnorms
+from polarbev.inference.graphs import CapturedCall
+from polarbev.inference.heads import MergedHeads, split_heads
+from polarbev.model import PolarBEV
+from polarbev.model.validation import check_inputs
+
+LOGGER = logging.getLogger(__name__)
+
+FOLD_TOLERANCE = 1e-3
+"""Largest change of the segmentation logits that BatchNorm folding may make, relative to their
+largest magnitude, on the example inputs (a correct fold changes them by about 1e-6)."""
+
+Tensors = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
+"""The engine's flat outputs: Cartesian (B, 5, X, Y) and polar (B, 5, A, R) head maps stacked as
+:data:`polarbev.inference.heads.HEAD_CHANNELS`, and the heights (B, T, A, R) metres."""
+
+
+class InferenceEngine(nn.Module):
+    """A PolarBEV model rewritten for inference; build it with :func:`optimize`.
+
+    Call it like the model: ``engine(images, lidar2img)`` with images (B, N, 3, H, W) of any
+    floating dtype and lidar2img (B, N, 4, 4) float32 or float64, on any device (they are copied
+    into the engine's input buffers, converted). It returns the model's dict: ``segmentation``
+    (B, 2, X, Y), ``offset`` (B, 2, X, Y), ``centerness`` (B, 1, X, Y), ``polar`` (the same maps on
+    the (A, R) grid) and ``heights`` (B, T, A, R) metres, in the engine's dtype (heights float32).
+    The head maps are views of one stacked tensor per grid. ``aux_segmentation`` is always an empty
+    list: the auxiliary heads only supervise training, and the engine does not run them.
+
+    With a CUDA graph, each input shape (B, N) is captured once, on its first call (a second or
+    so; the example inputs' shape is captured by :func:`optimize`), and replayed afterwards. The
+    outputs are fresh tensors when ``copy_outputs`` (the default); otherwise they are the graph's
+    static outputs, overwritten by the next call of the same shape.
+    """
+
+    def __init__(
+        self,
+        model: PolarBEV,
+        example_images: torch.Tensor,
+        example_lidar2img: torch.Tensor,
+        *,
+        dtype: torch.dtype | None,
+        channels_last: bool | None,
+        cuda_graph: bool | None,
+        compile: bool,
+        copy_outputs: bool,
+    ) -> None:
+        super().__init__()
+        weight = model.image_encoder.stem[0].weight
+        self.device = weight.device
+        self.dtype = dtype or weight.dtype
+        if not self.dtype.is_floating_point:
+            raise ValueError(f"dtype must be a floating-point dtype, got {self.dtype}")
+        on_cuda = self.device.type == "cuda"
+        self.cuda_graph = on_cuda if cuda_graph is None else cuda_graph
+        if self.cuda_graph and not on_cuda:
+            raise ValueError(f"cuda_graph=True needs a model on a CUDA device, this one is on {self.device}")
+        self.channels_last = on_cuda if channels_last is None else channels_last
+        self.copy_outputs = copy_outputs
+        self.config = model.config
+        check_inputs(example_images, example_lidar2img, self.config)
+        fold_dtype = torch.float64 if weight.dtype == torch.float64 else torch.float32
+        self.model = rewrite(model, *self._convert(example_images, example_lidar2img, fold_dtype))
+        self._cast(self.dtype, self.channels_last)
+        with torch.inference_mode():
+            positional, content, height_logit = self.model.initial_queries(1)
+        self.register_buffer("positional", positional.clone(), persistent=False)
+        self.register_buffer("content", content.clone(memory_format=torch.channels_last), persistent=False)
+        self.register_buffer("height_logit", height_logit.clone(), persistent=False)
+        self.run: Callable[[torch.Tensor, torch.Tensor], Tensors] = self.forward_tensors
+        if compile:
+            self.run = torch.compile(self.forward_tensors, dynamic=False)
+        self._graphs: dict[tuple[int, int], CapturedCall] = {}
+        if self.cuda_graph:
+            self._captured(*self._convert(example_images, example_lidar2img, self.dtype))
+
+    def _cast(self, dtype: torch.dtype, channels_last: bool) -> None:
+        """Weights to ``dtype`` and, with ``channels_last``, 4-D weights to NHWC. The cell centres
+        stay float32: they reach 50 m, which bfloat16 would round by up to 0.25 m."""
+        cells = self.model.cells
+        self.model.to(dtype)
+        self.model.cells = cells
+        if channels_last:
+            self.model.to(memory_format=torch.channels_last)
+
+    def _convert(
+        self, images: torch.Tensor, lidar2img: torch.Tensor, dtype: torch.dtype
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        return images.to(self.device, dtype), lidar2img.to(self.device, torch.float32)
+
+    def encode(self, images: torch.Tensor) -> torch.Tensor:
+        """(B, N, 3, H, W) images -> (B, N, H/8, W/8, C) channels-last features."""
+        return self.model.encode_images(images).contiguous()
+
+    def sample(self, features: torch.Tensor, lidar2img: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The T sampling iterations: features (B, N, Hf, Wf, C), lidar2img (B, N, 4, 4) ->
+        content (B, C, A, R) and heights (B, T, A, R) metres."""
+        batch = features.shape[0]
+        start = (
+            self.positional,
+            self.content.expand(batch, -1, -1, -1),
+            self.height_logit.expand(batch, -1),
+        )
+        content, heights, _ = self.model.iterate(features, lidar2img, start, auxiliary=False)
+        return content, heights
+
+    def decode(self, content: torch.Tensor) -> torch.Tensor:
+        """The BEV encoder-decoder: (B, C, A, R) -> (B, C, A, R)."""
+        return self.model.bev_encoder(content)
+
+    def head_maps(self, bev: torch.Tensor) -> torch.Tensor:
+        """The merged heads: (B, C, A, R) -> (B, 5, A, R) stacked polar maps."""
+        return self.model.heads(bev)
+
+    def to_cartesian(self, polar: torch.Tensor) -> torch.Tensor:
+        """(B, 5, A, R) stacked polar maps -> (B, 5, X, Y), in one resampling."""
+        return self.model.to_cartesian(polar)
+
+    def forward_tensors(self, images: torch.Tensor, lidar2img: torch.Tensor) -> Tensors:
+        """The whole forward on tensors already in the engine's device and dtype (what the graph holds)."""
+        content, heights = self.sample(self.encode(images), lidar2img)
+        polar = self.head_maps(self.decode(content))
+        return self.to_cartesian(polar), polar, heights
+
+    def _captured(self, images: torch.Tensor, lidar2img: torch.Tensor) -> CapturedCall:
+        key = (images.shape[0], images.shape[1])
+        if key not in self._graphs:
+            LOGGER.info("capturing a CUDA graph for inputs of (B, N) = %s", key)
+            with torch.inference_mode():
+                self._graphs[key] = CapturedCall(self.run, (images, lidar2img))
+        return self._graphs[key]
+
+    @torch.inference_mode()
+    def forward(self, images: torch.Tensor, lidar2img: torch.Tensor) -> dict[str, object]:
+        check_inputs(images, lidar2img, self.config)
+        if self.cuda_graph:
+            cartesian, polar, heights = self._captured(images, lidar2img)(images, lidar2img)
+            if self.copy_outputs:
+                cartesian, polar, heights = cartesian.clone(), polar.clone(), heights.clone()
+        else:
+            cartesian, polar, heights = self.run(*self._convert(images, lidar2img, self.dtype))
+        outputs: dict[str, object] = split_heads(cartesian)
+        outputs["aux_segmentation"] = []
+        outputs["polar"] = split_heads(polar)
+        outputs["heights"] = heights
+        return outputs
+
+
+def rewrite(model: PolarBEV, images: torch.Tensor, lidar2img: torch.Tensor) -> PolarBEV:
+    """An eval-mode copy of ``model`` in the dtype of ``images`` with its BatchNorms folded into the
+    convolutions before them, the three heads merged (:class:`MergedHeads`) and no auxiliary heads;
+    ``model`` is untouched.
+
+    ``images`` and ``lidar2img`` (float32 or float64, on the model's device) drive the search for conv-BN
+    pairs, and the folded copy must reproduce the original's segmentation logits on them within
+    :data:`FOLD_TOLERANCE` (``RuntimeError`` otherwise).
+    """
+    rewritten = copy.deepcopy(model).to(images.dtype).eval().requires_grad_(False)
+    with torch.inference_mode():
+        expected = rewritten(images, lidar2img)["segmentation"]
+        pairs = fold_batchnorms(rewritten, lambda: rewritten(images, lidar2img))
+        folded = rewritten(images, lidar2img)["segmentation"]
+    change = float((folded - expected).abs().max() / expected.abs().max().clamp_min(1e-12))
+    if not change <= FOLD_TOLERANCE:
+        raise RuntimeError(
+            f"folding {len(pairs)} BatchNorms changed the segmentation logits by {change:.2e} (relative), more than "
+            f"{FOLD_TOLERANCE:g}: a folded convolution's output must have another reader"
+        )
+    LOGGER.info("folded %d BatchNorms into their convolutions (logits changed by %.1e relative)", len(pairs), change)
+    rewritten.heads = MergedHeads(rewritten.heads)
+    rewritten.auxiliary_heads = nn.ModuleList()
+    return rewritten
+
+
+def optimize(
+    model: PolarBEV,
+    example_images: torch.Tensor,
+    example_lidar2img: torch.Tensor,
+    *,
+    dtype: torch.dtype | None = None,
+    channels_last: bool | None = None,
+    cuda_graph: bool | None = None,
+    compile: bool = False,
+    copy_outputs: bool = True,
+) -> InferenceEngine:
+    """Build an :class:`InferenceEngine` for ``model`` on the model's device; ``model`` is untouched.
+
+    Args:
+        model: a :class:`polarbev.PolarBEV` (trained weights: its BatchNorm statistics are folded).
+        example_images: (B, N, 3, H, W) images of the shape the engine will mostly see.
+        example_lidar2img: (B, N, 4, 4) matching calibration.
+        dtype: the engine's weights and activations (default: the model's). ``torch.bfloat16`` or
+            ``torch.float16`` on a GPU are the fast choices; the cell geometry and the projections
+            stay float32.
+        channels_last: NHWC weights and activations (default: on CUDA only, where cuDNN's NHWC
+            kernels are faster).
+        cuda_graph: capture the whole forward in a CUDA graph per input shape (default: on CUDA;
+            ``True`` on another device raises ``ValueError``).
+        compile: run the forward through ``torch.compile`` (inside the graph when there is one).
+        copy_outputs: with a CUDA graph, return fresh output tensors (default) rather than the
+            graph's static outputs, which the next call overwrites.
+
+    The engine equals the eager model within the rounding of ``dtype``: in float32, logits within
+    about 1e-4 of the eager model's (tested on CPU and GPU).
+    """
+    return InferenceEngine(
+        model,
+        example_images,
+        example_lidar2img,
+        dtype=dtype,
+        channels_last=channels_last,
+        cuda_graph=cuda_graph,
+        compile=compile,
+        copy_outputs=copy_outputs,
+    )
