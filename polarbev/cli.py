@@ -26,6 +26,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("polarbev.training.train_command", "train on a nuScenes-format dataset (torchrun for several GPUs)"),
     "eval": ("polarbev.training.eval_command", "score a checkpoint: IoU and PQ/SQ/RQ, the paper's table rows"),
     "export": ("polarbev.export_command", "export a model to ONNX (reference path) and torch.export, checked"),
+    "bench": (
+        "polarbev.benchmark.command",
+        "end-to-end frame rate, throughput, stage times and training rate of the model and the inference engine",
+    ),
     "demo": ("polarbev.demo", "draw the paper's figure on synthetic data with the shipped checkpoint (or --train one)"),
 }
 """Sub-command name -> (module, one-line help)."""

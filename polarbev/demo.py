@@ -28,6 +28,7 @@ import json
 import os
 import shutil
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -35,8 +36,9 @@ from typing import Any
 import torch
 
 from polarbev import runtime
+from polarbev.benchmark.timing import synchronize
+from polarbev.inference import optimize
 from polarbev.metrics import IoUMetric, PanopticMetric
-from polarbev.model import PolarBEV
 from polarbev.postprocess import predict_instances
 
 VERSION = "v1.0-mini"
@@ -133,11 +135,6 @@ def pick_device(name: str) -> torch.device:
     return torch.device(name)
 
 
-def synchronize(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
 def new_run_dir(parent: Path) -> Path:
     """A new, empty folder ``parent/<YYYYmmdd-HHMMSS>-<pid>`` (``-2``, ``-3``, ... appended when taken)."""
     parent.mkdir(parents=True, exist_ok=True)
@@ -219,9 +216,8 @@ def train_demo_model(dataroot: Path, runs_dir: Path, device: torch.device, steps
     return trained
 
 
-@torch.no_grad()
-def measure_fps(model: PolarBEV, images: torch.Tensor, lidar2img: torch.Tensor, repeats: int = 3) -> float:
-    """Frames (samples of all cameras) per second at batch 1, after one warm-up pass."""
+def measure_fps(model: Callable[..., object], images: torch.Tensor, lidar2img: torch.Tensor, repeats: int = 3) -> float:
+    """Frames (samples of all cameras) per second of ``model`` (or an engine) at batch 1, after one warm-up pass."""
     device = images.device
     model(images[:1], lidar2img[:1])
     synchronize(device)
@@ -327,8 +323,8 @@ def run_demo(
     batch = collate(shown)
     images, lidar2img = batch["images"].to(device), batch["lidar2img"].to(device)
     targets = batch["targets"][LABEL_SET]
-    with torch.no_grad():
-        outputs = model(images, lidar2img)
+    engine = optimize(model, images[:1], lidar2img[:1])
+    outputs = engine(images, lidar2img)
     segmentation = outputs["segmentation"].float().cpu()
     centerness, offset = outputs["centerness"].float().cpu(), outputs["offset"].float().cpu()
     instances = predict_instances(segmentation, centerness, offset)
@@ -355,7 +351,7 @@ def run_demo(
         (config.grid.num_angular, config.grid.num_radial, config.max_radius) if config.grid.kind == "polar" else None
     )
     save_figure(qualitative_figure(rows, config.bev, polar_grid=polar), output)
-    fps = measure_fps(model, images, lidar2img)
+    fps = measure_fps(engine, images, lidar2img)
     return DemoResult(
         figure=output,
         checkpoint=checkpoint,

@@ -38,12 +38,14 @@ def make_dataloader(
     distributed: bool = False,
     seed: int = 0,
     drop_last: bool = False,
+    pin_memory: bool = False,
 ) -> DataLoader:
     """A DataLoader with :func:`collate`.
 
-    With ``distributed`` (and ``torch.distributed`` initialised) each rank reads its own shard through a
-    ``DistributedSampler`` (call ``loader.sampler.set_epoch(epoch)`` every epoch to reshuffle); without it,
-    shuffling uses a generator seeded with ``seed``. Workers stay alive between epochs.
+        With ``distributed`` (and ``torch.distributed`` initialised) each rank reads its own shard through a
+        ``DistributedSampler`` (call ``loader.sampler.set_epoch(epoch)`` every epoch to reshuffle); without it,
+        shuffling uses a generator seeded with ``seed``. Workers stay alive between epochs. ``pin_memory``
+    puts batches in page-locked memory, so that their copy to a GPU can be asynchronous.
     """
     sampler = None
     generator = None
@@ -61,5 +63,6 @@ def make_dataloader(
         collate_fn=collate,
         drop_last=drop_last,
         generator=generator,
+        pin_memory=pin_memory,
         persistent_workers=num_workers > 0,
     )

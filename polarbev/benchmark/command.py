@@ -1,0 +1,61 @@
+"""``polarbev bench``: end-to-end frame rate, throughput, stage times, the engine's agreement with
+the eager model, the training-step rate and a CPU section, in one run, one table and one JSON."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+import torch
+
+from polarbev.benchmark import suite
+from polarbev.benchmark.environment import environment
+from polarbev.benchmark.report import markdown, write_results
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--json", metavar="PATH", help="write every figure here as JSON (atomically)")
+    parser.add_argument("--markdown", metavar="PATH", help="also write the printed table here")
+    parser.add_argument(
+        "--device", default="auto", help="auto (CUDA when available), cuda, cuda:1 or cpu (default: %(default)s)"
+    )
+    parser.add_argument(
+        "--quick", action="store_true", help="only 224x480 T=2 at batch 1 (and the tiny preset on the CPU)"
+    )
+    parser.add_argument(
+        "--compile", action="store_true", help="also time the engine with torch.compile inside its graph"
+    )
+    parser.add_argument("--no-training", action="store_true", help="skip the training-step rate")
+    parser.add_argument("--no-cpu", action="store_true", help="skip the CPU section")
+    parser.add_argument(
+        "--cache-dir", help="where the synthetic dataset of the training rate goes (default: the polarbev cache)"
+    )
+
+
+def _device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device = torch.device(name)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"--device {name}: no CUDA device is available")
+    return device
+
+
+def run(args: argparse.Namespace) -> int:
+    logging.getLogger("polarbev").setLevel(logging.ERROR)  # random-init warnings of the benchmarked models
+    device = _device(args.device)
+    torch.backends.cudnn.benchmark = True
+    results: dict = {"environment": environment(device)}
+    if device.type == "cuda":
+        results.update(suite.gpu_rows(device, quick=args.quick, compile=args.compile))
+        results["stages"] = suite.stage_breakdown(device)
+        results["agreement"] = suite.agreement_rows(device, args.cache_dir)
+        results["profile"] = suite.kernel_profile(device)
+        if not args.no_training:
+            results["training"] = suite.training_rate(device, args.cache_dir, quick=args.quick)
+    if not args.no_cpu or device.type == "cpu":
+        results["cpu"] = suite.cpu_rows(quick=args.quick)
+    write_results(results, args.json, args.markdown)
+    sys.stdout.write(markdown(results))
+    return 0

@@ -1,0 +1,71 @@
+"""The benchmark's one printed table (markdown) and its JSON file."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from polarbev.atomic import atomic_write_text
+
+
+def _rate_table(rows: list[dict], unit: str) -> list[str]:
+    lines = [
+        f"| case | variant | median ms | {unit} | x reference | peak GPU MiB |",
+        "|---|---|---|---|---|---|",
+    ]
+    for row in rows:
+        memory = "" if row["peak_memory_mib"] is None else f"{row['peak_memory_mib']:.0f}"
+        lines.append(
+            f"| {row['case']} | {row['variant']} | {row['median_ms']:.3f} | {row['fps']:.1f} | "
+            f"{row['speedup']:.2f}x | {memory} |"
+        )
+    return lines
+
+
+def _stage_table(stages: dict[str, dict[str, float]]) -> list[str]:
+    columns = list(stages)
+    names = list(next(iter(stages.values())))
+    lines = ["| stage | " + " | ".join(f"{column} ms" for column in columns) + " |", "|---" * (len(columns) + 1) + "|"]
+    for name in [*names, "sum"]:
+        values = [sum(stages[c].values()) if name == "sum" else stages[c][name] for c in columns]
+        lines.append(f"| {name} | " + " | ".join(f"{value:.3f}" for value in values) + " |")
+    return lines
+
+
+def _scores(scores: dict[str, float]) -> str:
+    return ", ".join(f"{key} {value:.4g}" for key, value in scores.items())
+
+
+def markdown(results: dict) -> str:
+    """The whole run as markdown: environment, frame rates, throughput, stages, agreement,
+    training rate, CPU section, profile."""
+    env = results["environment"]
+    lines = ["# polarbev bench", "", "| fact | value |", "|---|---|"]
+    lines += [f"| {key} | {value} |" for key, value in env.items()]
+    sections = (
+        ("fps", "Batch-1 frame rate (synchronised latency per frame, host work included)", "FPS"),
+        ("throughput", "Batch-8 throughput", "samples/s"),
+        ("cpu", "CPU, batch 1", "FPS"),
+    )
+    for key, title, unit in sections:
+        if results.get(key):
+            lines += ["", f"## {title}", "", *_rate_table(results[key], unit)]
+    if results.get("stages"):
+        lines += ["", "## Stage breakdown (224x480, T = 2, B = 1)", "", *_stage_table(results["stages"])]
+    for name, scores in results.get("agreement", {}).items():
+        lines += ["", f"Agreement, {name}: {_scores(scores)}"]
+    if results.get("training"):
+        training = results["training"]
+        lines += ["", "## Training step rate", "", "```", json.dumps(training, indent=2), "```"]
+    if results.get("profile"):
+        lines += ["", "## Top kernels of the bfloat16 engine (torch.profiler, 10 forwards)", "", "```"]
+        lines += [results["profile"], "```"]
+    return "\n".join(lines) + "\n"
+
+
+def write_results(results: dict, json_path: str | Path | None, markdown_path: str | Path | None) -> None:
+    """Write the JSON and the markdown (each atomically) where asked."""
+    if json_path is not None:
+        atomic_write_text(json_path, json.dumps(results, indent=2))
+    if markdown_path is not None:
+        atomic_write_text(markdown_path, markdown(results))

@@ -1,0 +1,195 @@
+"""One run of the end-to-end benchmark: every case and variant, the stage breakdown, the engine's
+agreement with the eager model, the training rate and the CPU section, as JSON-ready dicts."""
+
+from __future__ import annotations
+
+import gc
+from collections.abc import Iterable
+
+import torch
+
+from polarbev import runtime
+from polarbev.benchmark.end_to_end import (
+    COMPILED_VARIANT,
+    CPU_CASES,
+    CPU_VARIANTS,
+    FPS_CASES,
+    GPU_VARIANTS,
+    THROUGHPUT_CASES,
+    Case,
+    input_sets,
+    random_model,
+    variant_call,
+)
+from polarbev.benchmark.stages import eager_breakdown, engine_breakdown
+from polarbev.benchmark.timing import latency_ms
+from polarbev.benchmark.training import synthetic_dataset, training_rates
+from polarbev.inference import agreement, optimize
+from polarbev.model import PolarBEV
+from polarbev.runtime import set_backend
+
+STAGE_CASE = Case("fast_224x480", 2, 1)
+TRAINING_SCENES = 10
+TRAINING_SAMPLES_PER_SCENE = 12
+"""The synthetic dataset of the training rate and of the agreement sample: 8 train scenes, 96
+samples, 12 batches of 8 (the loader's epochs repeat over the timed steps, as in training)."""
+"""The case whose stages are broken down and whose engine output is compared with the eager model's."""
+
+
+def _peak_memory_mib(device: torch.device) -> float | None:
+    return torch.cuda.max_memory_allocated(device) / 2**20 if device.type == "cuda" else None
+
+
+def _release(device: torch.device) -> None:
+    gc.collect()
+    if device.type == "cuda":
+        torch.cuda.empty_cache()
+        torch.cuda.reset_peak_memory_stats(device)
+
+
+def measure_case(case: Case, variants: Iterable[str], device: torch.device) -> list[dict]:
+    """One row per variant: median latency (ms, synchronised, host work included), frames per
+    second (samples per second at B > 1), peak allocated GPU memory (MiB, the eager model's
+    weights included) and the speed-up over the case's first variant."""
+    model = random_model(case, device)
+    inputs = input_sets(case, device)
+    rows = []
+    for variant in variants:
+        _release(device)
+        call = variant_call(variant, model, inputs)
+        timing = latency_ms(call, device)
+        rows.append(
+            {
+                "case": case.label,
+                "image": f"{case.config.image.height}x{case.config.image.width}",
+                "iterations": case.iterations,
+                "batch": case.batch,
+                "variant": variant,
+                **timing,
+                "fps": case.batch / timing["median_ms"] * 1e3,
+                "peak_memory_mib": _peak_memory_mib(device),
+                "speedup": rows[0]["median_ms"] / timing["median_ms"] if rows else 1.0,
+            }
+        )
+        del call
+    return rows
+
+
+def stage_breakdown(device: torch.device, case: Case = STAGE_CASE) -> dict[str, dict[str, float]]:
+    """Milliseconds per stage of the bfloat16 engine (each stage's own CUDA graph: device time) and
+    of the eager model under bfloat16 autocast (synchronised, host work included)."""
+    model = random_model(case, device)
+    images, lidar2img = input_sets(case, device, count=1)[0]
+    engine = optimize(model, images, lidar2img, dtype=torch.bfloat16)
+    return {
+        "engine bf16 (graph per stage)": engine_breakdown(engine, images, lidar2img),
+        "eager bf16 kernels": eager_breakdown(model, images, lidar2img),
+    }
+
+
+def engine_agreement(
+    model: PolarBEV, images: torch.Tensor, lidar2img: torch.Tensor, device: torch.device
+) -> dict[str, float]:
+    """The bfloat16 engine against the eager float32 model (reference ops on the CPU, kernels on
+    CUDA) on one sample: vehicle IoU of the argmax maps and the largest differences."""
+    images, lidar2img = images.to(device), lidar2img.to(device)
+    with torch.inference_mode(), set_backend("auto"):
+        expected = model(images, lidar2img)
+    engine = optimize(model, images, lidar2img, dtype=torch.bfloat16)
+    return agreement(expected, engine(images, lidar2img))
+
+
+def kernel_profile(device: torch.device, case: Case = STAGE_CASE, rows: int = 25) -> str:
+    """``torch.profiler``'s table of the top kernels (device time) of 10 bfloat16 engine forwards,
+    run outside the graph so that each kernel shows."""
+    from torch.profiler import ProfilerActivity, profile
+
+    model = random_model(case, device)
+    images, lidar2img = input_sets(case, device, count=1)[0]
+    engine = optimize(model, images, lidar2img, dtype=torch.bfloat16, cuda_graph=False)
+    images = images.to(torch.bfloat16)
+    with torch.inference_mode():
+        for _ in range(3):
+            engine.forward_tensors(images, lidar2img)
+        torch.cuda.synchronize(device)
+        with profile(activities=[ProfilerActivity.CUDA]) as profiler:
+            for _ in range(10):
+                engine.forward_tensors(images, lidar2img)
+            torch.cuda.synchronize(device)
+    return profiler.key_averages().table(sort_by="cuda_time_total", row_limit=rows, max_name_column_width=90)
+
+
+def gpu_rows(device: torch.device, quick: bool, compile: bool) -> dict[str, list[dict]]:
+    """The batch-1 frame-rate rows and the batch-8 throughput rows (``quick``: 224x480 T = 2 only)."""
+    fps_cases = FPS_CASES[1:2] if quick else FPS_CASES
+    throughput_cases = () if quick else THROUGHPUT_CASES
+    variants = GPU_VARIANTS + ((COMPILED_VARIANT,) if compile else ())
+    result: dict[str, list[dict]] = {"fps": [], "throughput": []}
+    for key, cases in (("fps", fps_cases), ("throughput", throughput_cases)):
+        for case in cases:
+            rows = measure_case(case, variants, device)
+            result[key] += rows
+            print("\n".join(format_row(row) for row in rows), flush=True)
+    return result
+
+
+def cpu_rows(quick: bool) -> list[dict]:
+    """The CPU section: the tiny preset and the default model at batch 1 (``quick``: tiny only)."""
+    rows = []
+    for case in CPU_CASES[:1] if quick else CPU_CASES:
+        rows += measure_case(case, CPU_VARIANTS, torch.device("cpu"))
+        print("\n".join(format_row(row) for row in rows[-len(CPU_VARIANTS) :]), flush=True)
+    return rows
+
+
+def format_row(row: dict) -> str:
+    """One line of progress output for a measured row."""
+    memory = "" if row["peak_memory_mib"] is None else f", peak {row['peak_memory_mib']:.0f} MiB"
+    return (
+        f"{row['case']:<34} {row['variant']:<28} {row['median_ms']:8.3f} ms  {row['fps']:8.1f} /s  "
+        f"x{row['speedup']:.2f}{memory}"
+    )
+
+
+def synthetic_sample(dataroot, version: str, config) -> tuple[torch.Tensor, torch.Tensor]:
+    """The first validation sample of a synthetic dataset: images (1, N, 3, H, W), lidar2img (1, N, 4, 4)."""
+    from polarbev.data import NuScenesBEV, collate
+
+    dataset = NuScenesBEV(dataroot, version, "val", image=config.image, label_sets={"bench": (config.bev, "mask")})
+    batch = collate([dataset[0]])
+    return batch["images"], batch["lidar2img"]
+
+
+def agreement_rows(device: torch.device, cache_dir: str | None) -> dict[str, dict[str, float]]:
+    """The bfloat16 engine against the eager float32 model on a synthetic sample: the shipped demo
+    checkpoint on the demo's validation sample, and the default model (random weights) on a
+    sample rendered at its input size."""
+    from polarbev import demo
+    from polarbev.training import load_model
+
+    root = demo.cache_root(cache_dir)
+    workers = runtime.available_cpus()
+    trained = load_model(demo.SHIPPED_CHECKPOINT, device)
+    dataroot = demo.ensure_dataset(root, demo.DatasetSpec(), workers, progress=False)
+    images, lidar2img = synthetic_sample(dataroot, demo.VERSION, trained.config)
+    rows = {"shipped demo checkpoint (tiny), demo val sample": engine_agreement(trained, images, lidar2img, device)}
+    model = random_model(STAGE_CASE, device)
+    dataroot = synthetic_dataset(model.config, root, TRAINING_SCENES, TRAINING_SAMPLES_PER_SCENE, workers)
+    images, lidar2img = synthetic_sample(dataroot, demo.VERSION, model.config)
+    rows["default model (random weights), 224x480 synthetic val sample"] = engine_agreement(
+        model, images, lidar2img, device
+    )
+    return rows
+
+
+def training_rate(device: torch.device, cache_dir: str | None, quick: bool) -> dict:
+    """The bfloat16 training step of the default model at batch 8, GPU-only and fed by the data
+    loader over a synthetic dataset rendered at its input size (:mod:`polarbev.benchmark.training`)."""
+    from polarbev import demo
+
+    config = STAGE_CASE.config
+    dataroot = synthetic_dataset(
+        config, demo.cache_root(cache_dir), TRAINING_SCENES, TRAINING_SAMPLES_PER_SCENE, runtime.available_cpus()
+    )
+    steps = 5 if quick else 30
+    return training_rates(config, dataroot, demo.VERSION, "train", batch=8, steps=steps, warmup=5, device=device)

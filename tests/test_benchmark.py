@@ -1,0 +1,60 @@
+"""``polarbev bench`` and its stage breakdown, on the CPU."""
+
+from __future__ import annotations
+
+import json
+
+import torch
+
+from polarbev import cli
+from polarbev.benchmark.end_to_end import Case, input_sets, random_model
+from polarbev.benchmark.stages import STAGES, eager_breakdown, eager_stages, engine_stages, stage_inputs
+from polarbev.inference import optimize
+
+CASE = Case("tiny", 2, 1)
+
+
+def test_the_stages_compose_to_the_whole_forward():
+    device = torch.device("cpu")
+    model = random_model(CASE, device)
+    images, lidar2img = input_sets(CASE, device, count=1)[0]
+    engine = optimize(model, images, lidar2img)
+    with torch.inference_mode():
+        expected = model(images, lidar2img)
+        for stages in (engine_stages(engine), eager_stages(model)):
+            assert [name for name, _ in stages] == list(STAGES)
+            _, last = stages[-1]
+            cartesian = last(*stage_inputs(stages, (images, lidar2img))[-1])
+            segmentation = cartesian[0][:, :2]  # engine: stacked maps; eager: the segmentation map first
+            torch.testing.assert_close(segmentation, expected["segmentation"], rtol=1e-4, atol=1e-4)
+
+
+def test_eager_breakdown_times_every_stage():
+    device = torch.device("cpu")
+    model = random_model(CASE, device)
+    images, lidar2img = input_sets(CASE, device, count=1)[0]
+    times = eager_breakdown(model, images, lidar2img, variant="eager fp32 reference")
+    assert list(times) == list(STAGES)
+    assert all(value > 0 for value in times.values())
+
+
+def test_bench_command_on_the_cpu_writes_json_and_a_table(tmp_path, capsys):
+    json_path, markdown_path = tmp_path / "bench.json", tmp_path / "bench.md"
+    status = cli.main(
+        ["bench", "--device", "cpu", "--quick", "--json", str(json_path), "--markdown", str(markdown_path)]
+    )
+    assert status == 0
+    results = json.loads(json_path.read_text())
+    rows = results["cpu"]
+    assert [row["variant"] for row in rows] == ["eager fp32 reference", "engine fp32"]
+    assert all(row["fps"] > 0 and row["calls"] >= 10 for row in rows)
+    assert results["environment"]["device"] == "cpu" and results["environment"]["torch"] == torch.__version__
+    printed = capsys.readouterr().out
+    assert "| tiny 64x128 T=2 B=1 | engine fp32 |" in printed
+    assert markdown_path.read_text() in printed
+
+
+def test_bench_on_a_missing_gpu_is_a_one_line_error(capsys, monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert cli.main(["bench", "--device", "cuda"]) == cli.ERROR_STATUS
+    assert "no CUDA device is available" in capsys.readouterr().err
