@@ -18,10 +18,13 @@ from polarbev.runtime import set_backend
 INPUT_SETS = 4
 """Distinct input sets the timed calls cycle through, so that no call reads its images from L2."""
 
-GPU_VARIANTS = ("eager fp32 reference", "eager fp32 kernels", "eager bf16 kernels", "engine bf16")
+GPU_VARIANTS = ("eager fp32 reference", "eager fp32 kernels", "eager bf16 kernels", "engine bf16", "engine fp16")
 """The rows of each GPU case: the eager model on the pure-torch reference ops (the baseline), the
 eager model on the Triton kernels in float32 and under bfloat16 autocast, and the engine
-(:func:`polarbev.inference.optimize`, bfloat16, CUDA graph)."""
+(:func:`polarbev.inference.optimize`, CUDA graph) in bfloat16 and in float16."""
+
+DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
+"""A variant name's dtype word -> the dtype."""
 
 COMPILED_VARIANT = "engine bf16 compiled"
 """The engine with its forward through ``torch.compile`` inside the graph (``polarbev bench --compile``)."""
@@ -79,6 +82,11 @@ def input_sets(case: Case, device: torch.device, count: int = INPUT_SETS) -> lis
     ]
 
 
+def variant_dtype(variant: str) -> torch.dtype:
+    """The dtype a variant's name gives (``"engine fp16"`` -> ``torch.float16``)."""
+    return next(DTYPES[word] for word in variant.split() if word in DTYPES)
+
+
 @contextlib.contextmanager
 def eager_context(variant: str, device: torch.device) -> Iterator[None]:
     """What an eager variant (see :data:`GPU_VARIANTS`) runs under: no autograd, and its backend or autocast."""
@@ -99,7 +107,7 @@ def variant_call(
     """
     device = inputs[0][0].device
     if variant.startswith("engine"):
-        dtype = torch.bfloat16 if "bf16" in variant else torch.float32
+        dtype = variant_dtype(variant)
         engine = optimize(model, *inputs[0], dtype=dtype, compile=variant == COMPILED_VARIANT)
         return lambda index: engine(*inputs[index % len(inputs)])
 

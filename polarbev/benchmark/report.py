@@ -52,8 +52,10 @@ def markdown(results: dict) -> str:
             lines += ["", f"## {title}", "", *_rate_table(results[key], unit)]
     if results.get("stages"):
         lines += ["", "## Stage breakdown (224x480, T = 2, B = 1)", "", *_stage_table(results["stages"])]
-    for name, scores in results.get("agreement", {}).items():
-        lines += ["", f"Agreement, {name}: {_scores(scores)}"]
+    if results.get("agreement"):
+        lines += ["", "## The engine against the eager fp32 model", ""]
+        for sample, engines in results["agreement"].items():
+            lines += [f"- {sample}:", *(f"  - {engine}: {_scores(scores)}" for engine, scores in engines.items())]
     if results.get("training"):
         training = results["training"]
         lines += ["", "## Training step rate", "", "```", json.dumps(training, indent=2), "```"]

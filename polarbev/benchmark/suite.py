@@ -13,6 +13,7 @@ from polarbev.benchmark.end_to_end import (
     COMPILED_VARIANT,
     CPU_CASES,
     CPU_VARIANTS,
+    DTYPES,
     FPS_CASES,
     GPU_VARIANTS,
     THROUGHPUT_CASES,
@@ -89,14 +90,18 @@ def stage_breakdown(device: torch.device, case: Case = STAGE_CASE) -> dict[str, 
 
 def engine_agreement(
     model: PolarBEV, images: torch.Tensor, lidar2img: torch.Tensor, device: torch.device
-) -> dict[str, float]:
-    """The bfloat16 engine against the eager float32 model (reference ops on the CPU, kernels on
-    CUDA) on one sample: vehicle IoU of the argmax maps and the largest differences."""
+) -> dict[str, dict[str, float]]:
+    """The engine in each of float32, bfloat16 and float16 against the eager float32 model
+    (reference ops on the CPU, kernels on CUDA) on one sample: vehicle IoU of the argmax maps and
+    the largest differences."""
     images, lidar2img = images.to(device), lidar2img.to(device)
     with torch.inference_mode(), set_backend("auto"):
         expected = model(images, lidar2img)
-    engine = optimize(model, images, lidar2img, dtype=torch.bfloat16)
-    return agreement(expected, engine(images, lidar2img))
+    scores = {}
+    for name, dtype in DTYPES.items():
+        engine = optimize(model, images, lidar2img, dtype=dtype)
+        scores[f"engine {name}"] = agreement(expected, engine(images, lidar2img))
+    return scores
 
 
 def kernel_profile(device: torch.device, case: Case = STAGE_CASE, rows: int = 25) -> str:
@@ -120,14 +125,15 @@ def kernel_profile(device: torch.device, case: Case = STAGE_CASE, rows: int = 25
 
 
 def gpu_rows(device: torch.device, quick: bool, compile: bool) -> dict[str, list[dict]]:
-    """The batch-1 frame-rate rows and the batch-8 throughput rows (``quick``: 224x480 T = 2 only)."""
+    """The batch-1 frame-rate rows and the batch-8 throughput rows (``quick``: 224x480 T = 2 only);
+    ``compile`` adds the compiled engine to the 224x480 T = 2 case (compiling takes a while per shape)."""
     fps_cases = FPS_CASES[1:2] if quick else FPS_CASES
     throughput_cases = () if quick else THROUGHPUT_CASES
-    variants = GPU_VARIANTS + ((COMPILED_VARIANT,) if compile else ())
     result: dict[str, list[dict]] = {"fps": [], "throughput": []}
     for key, cases in (("fps", fps_cases), ("throughput", throughput_cases)):
         for case in cases:
-            rows = measure_case(case, variants, device)
+            compiled = (COMPILED_VARIANT,) if compile and case == STAGE_CASE else ()
+            rows = measure_case(case, GPU_VARIANTS + compiled, device)
             result[key] += rows
             print("\n".join(format_row(row) for row in rows), flush=True)
     return result
@@ -160,8 +166,8 @@ def synthetic_sample(dataroot, version: str, config) -> tuple[torch.Tensor, torc
     return batch["images"], batch["lidar2img"]
 
 
-def agreement_rows(device: torch.device, cache_dir: str | None) -> dict[str, dict[str, float]]:
-    """The bfloat16 engine against the eager float32 model on a synthetic sample: the shipped demo
+def agreement_rows(device: torch.device, cache_dir: str | None) -> dict[str, dict[str, dict[str, float]]]:
+    """The engine (each dtype) against the eager float32 model on a synthetic sample: the shipped demo
     checkpoint on the demo's validation sample, and the default model (random weights) on a
     sample rendered at its input size."""
     from polarbev import demo

@@ -1,0 +1,29 @@
+#!/usr/bin/env bash
+# The GPU run of the end-to-end benchmark: the GPU tests of the engine and the kernels, then
+# `polarbev bench` (every case, the stage breakdown, agreement, profile, training rate, CPU section),
+# then, with SUITE=1, the pytest-benchmark suite. Everything goes under $OUT.
+# Usage (repository root, CUDA machine): OUT=/some/dir [BENCH_ARGS="--compile"] [SUITE=1] bash bench/device_bench.sh
+# Wheels of packages the machine lacks (efficientnet-pytorch, nuscenes-devkit, ...) may lie in .whl/.
+set -uo pipefail
+export PYTHONUNBUFFERED=1
+OUT=${OUT:-bench_out}
+mkdir -p "$OUT"
+if [ -d .whl ]; then
+  for wheel in .whl/*.whl; do  # only what the machine lacks: a carried scikit-learn must not shadow its own
+    module=$(basename "$wheel" | cut -d- -f1 | sed 's/scikit_learn/sklearn/; s/nuscenes_devkit/nuscenes/')
+    python -c "import $module" 2>/dev/null || python -m pip install -q --no-index --no-deps --no-compile --target /tmp/site "$wheel"
+  done
+fi
+[ -e polarbev/kernels ] || ln -s ../kernels polarbev/kernels  # pyproject maps kernels/ to polarbev.kernels
+export PYTHONPATH="$(pwd):/tmp/site:${PYTHONPATH:-}" POLARBEV_CACHE=${POLARBEV_CACHE:-/tmp/polarbev-cache}
+nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee "$OUT/env.txt"
+python -c "import torch, triton; print('torch', torch.__version__, 'cuda', torch.version.cuda, 'triton', triton.__version__)" | tee -a "$OUT/env.txt"
+timeout "${TEST_TIMEOUT:-300}" python -m pytest -q -m gpu tests/test_inference.py tests/test_kernels_gpu.py \
+  -p no:cacheprovider 2>&1 | tee "$OUT/gpu_tests.log" | tail -6
+# shellcheck disable=SC2086
+timeout "${BENCH_TIMEOUT:-420}" python -m polarbev bench --json "$OUT/bench.json" --markdown "$OUT/bench.md" \
+  ${BENCH_ARGS:-} 2>&1 | tee "$OUT/bench.log" | grep -v "^|"
+if [ "${SUITE:-0}" = 1 ]; then
+  timeout "${SUITE_TIMEOUT:-240}" python -m pytest -q bench/ -p no:cacheprovider --benchmark-json "$OUT/pytest_bench.json" \
+    --benchmark-columns=median,mean,min,rounds 2>&1 | tee "$OUT/pytest_bench.log" | tail -45
+fi
