@@ -182,6 +182,11 @@ def gpu_engine_case(dtype: torch.dtype, **options):
 
 @pytest.mark.gpu
 def test_gpu_engine_fp32_equals_the_eager_model_and_recaptures_a_new_batch():
+    with engine_module.full_float32():  # both sides without TF32, which blurs fp32 convs by about 1e-3
+        check_gpu_engine_fp32()
+
+
+def check_gpu_engine_fp32():
     model, engine, images, lidar2img, expected, seed = gpu_engine_case(torch.float32, channels_last=True)
     assert engine.cuda_graph
     outputs = engine(images, lidar2img)

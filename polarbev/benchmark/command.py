@@ -47,15 +47,20 @@ def run(args: argparse.Namespace) -> int:
     device = _device(args.device)
     torch.backends.cudnn.benchmark = True
     results: dict = {"environment": environment(device)}
+
+    def record(key: str, value: object) -> None:  # written after each section, so a cut-short run keeps its part
+        results[key] = value
+        write_results(results, args.json, args.markdown)
+
     if device.type == "cuda":
-        results.update(suite.gpu_rows(device, quick=args.quick, compile=args.compile))
-        results["stages"] = suite.stage_breakdown(device)
-        results["agreement"] = suite.agreement_rows(device, args.cache_dir)
-        results["profile"] = suite.kernel_profile(device)
+        for key, value in suite.gpu_rows(device, quick=args.quick, compile=args.compile).items():
+            record(key, value)
+        record("stages", suite.stage_breakdown(device))
+        record("profile", suite.kernel_profile(device))
+        record("agreement", suite.agreement_rows(device, args.cache_dir))
         if not args.no_training:
-            results["training"] = suite.training_rate(device, args.cache_dir, quick=args.quick)
+            record("training", suite.training_rate(device, args.cache_dir, quick=args.quick))
     if not args.no_cpu or device.type == "cpu":
-        results["cpu"] = suite.cpu_rows(quick=args.quick)
-    write_results(results, args.json, args.markdown)
+        record("cpu", suite.cpu_rows(quick=args.quick))
     sys.stdout.write(markdown(results))
     return 0

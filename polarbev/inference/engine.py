@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 import torch
 from torch import nn
@@ -82,7 +83,7 @@ class InferenceEngine(nn.Module):
             self.run = torch.compile(self.forward_tensors, dynamic=False)
         self._graphs: dict[tuple[int, int], CapturedCall] = {}
         if self.cuda_graph:
-            self._captured(*self._convert(example_images, example_lidar2img, self.dtype))
+            self._graph_for(example_images, example_lidar2img)
 
     def _cast(self, dtype: torch.dtype, channels_last: bool) -> None:
         """Weights to ``dtype`` and, with ``channels_last``, 4-D weights to NHWC. The cell centres
@@ -132,19 +133,20 @@ class InferenceEngine(nn.Module):
         polar = self.head_maps(self.decode(content))
         return self.to_cartesian(polar), polar, heights
 
-    def _captured(self, images: torch.Tensor, lidar2img: torch.Tensor) -> CapturedCall:
+    def _graph_for(self, images: torch.Tensor, lidar2img: torch.Tensor) -> CapturedCall:
+        """The captured forward for inputs of this (B, N), captured now if it is the first of its shape."""
         key = (images.shape[0], images.shape[1])
         if key not in self._graphs:
             LOGGER.info("capturing a CUDA graph for inputs of (B, N) = %s", key)
             with torch.inference_mode():
-                self._graphs[key] = CapturedCall(self.run, (images, lidar2img))
+                self._graphs[key] = CapturedCall(self.run, self._convert(images, lidar2img, self.dtype))
         return self._graphs[key]
 
     @torch.inference_mode()
     def forward(self, images: torch.Tensor, lidar2img: torch.Tensor) -> dict[str, object]:
         check_inputs(images, lidar2img, self.config)
         if self.cuda_graph:
-            cartesian, polar, heights = self._captured(images, lidar2img)(images, lidar2img)
+            cartesian, polar, heights = self._graph_for(images, lidar2img)(images, lidar2img)
             if self.copy_outputs:
                 cartesian, polar, heights = cartesian.clone(), polar.clone(), heights.clone()
         else:
@@ -154,6 +156,24 @@ class InferenceEngine(nn.Module):
         outputs["polar"] = split_heads(polar)
         outputs["heights"] = heights
         return outputs
+
+
+@contextlib.contextmanager
+def full_float32() -> Iterator[None]:
+    """float32 convolutions and matrix products without TF32 inside the block (cuDNN's TF32 default
+    would blur the fold check by about 1e-3)."""
+    precision = torch.get_float32_matmul_precision()
+    torch.set_float32_matmul_precision("highest")
+    try:
+        with torch.backends.cudnn.flags(
+            enabled=torch.backends.cudnn.enabled,
+            benchmark=torch.backends.cudnn.benchmark,
+            deterministic=torch.backends.cudnn.deterministic,
+            allow_tf32=False,
+        ):
+            yield
+    finally:
+        torch.set_float32_matmul_precision(precision)
 
 
 def rewrite(model: PolarBEV, images: torch.Tensor, lidar2img: torch.Tensor) -> PolarBEV:
@@ -166,7 +186,7 @@ def rewrite(model: PolarBEV, images: torch.Tensor, lidar2img: torch.Tensor) -> P
     :data:`FOLD_TOLERANCE` (``RuntimeError`` otherwise).
     """
     rewritten = copy.deepcopy(model).to(images.dtype).eval().requires_grad_(False)
-    with torch.inference_mode():
+    with torch.inference_mode(), full_float32():
         expected = rewritten(images, lidar2img)["segmentation"]
         pairs = fold_batchnorms(rewritten, lambda: rewritten(images, lidar2img))
         folded = rewritten(images, lidar2img)["segmentation"]
