@@ -40,6 +40,8 @@ class InferenceEngine(nn.Module):
 
     With a CUDA graph, each input shape (B, N) is captured once, on its first call (a second or
     so; the example inputs' shape is captured by :func:`optimize`), and replayed afterwards. The
+    capture times cuDNN's convolution algorithms first (``cudnn.benchmark`` for its duration only),
+    so the graph keeps the fastest. The
     outputs are fresh tensors when ``copy_outputs`` (the default); otherwise they are the graph's
     static outputs, overwritten by the next call of the same shape.
     """
@@ -138,7 +140,7 @@ class InferenceEngine(nn.Module):
         key = (images.shape[0], images.shape[1])
         if key not in self._graphs:
             LOGGER.info("capturing a CUDA graph for inputs of (B, N) = %s", key)
-            with torch.inference_mode():
+            with torch.inference_mode(), cudnn_flags(benchmark=True):  # the graph keeps the fastest algorithms
                 self._graphs[key] = CapturedCall(self.run, self._convert(images, lidar2img, self.dtype))
         return self._graphs[key]
 
@@ -159,18 +161,27 @@ class InferenceEngine(nn.Module):
 
 
 @contextlib.contextmanager
+def cudnn_flags(**changes: bool) -> Iterator[None]:
+    """cuDNN's flags with ``changes`` (``benchmark``, ``allow_tf32``, ...) inside the block, the others as they are."""
+    backend = torch.backends.cudnn
+    flags = {
+        "enabled": backend.enabled,
+        "benchmark": backend.benchmark,
+        "deterministic": backend.deterministic,
+        "allow_tf32": backend.allow_tf32,
+    }
+    with backend.flags(**{**flags, **changes}):
+        yield
+
+
+@contextlib.contextmanager
 def full_float32() -> Iterator[None]:
     """float32 convolutions and matrix products without TF32 inside the block (cuDNN's TF32 default
     would blur the fold check by about 1e-3)."""
     precision = torch.get_float32_matmul_precision()
     torch.set_float32_matmul_precision("highest")
     try:
-        with torch.backends.cudnn.flags(
-            enabled=torch.backends.cudnn.enabled,
-            benchmark=torch.backends.cudnn.benchmark,
-            deterministic=torch.backends.cudnn.deterministic,
-            allow_tf32=False,
-        ):
+        with cudnn_flags(allow_tf32=False):
             yield
     finally:
         torch.set_float32_matmul_precision(precision)
