@@ -18,7 +18,7 @@ fi
 export PYTHONPATH="$(pwd):/tmp/site:${PYTHONPATH:-}" POLARBEV_CACHE=${POLARBEV_CACHE:-/tmp/polarbev-cache}
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee "$OUT/env.txt"
 python -c "import torch, triton; print('torch', torch.__version__, 'cuda', torch.version.cuda, 'triton', triton.__version__)" | tee -a "$OUT/env.txt"
-timeout "${TEST_TIMEOUT:-300}" python -m pytest -q -m gpu tests/test_inference.py tests/test_kernels_gpu.py \
+timeout "${TEST_TIMEOUT:-300}" python -m pytest -q -m gpu ${GPU_TESTS:-tests/test_inference.py tests/test_kernels_gpu.py} \
   -p no:cacheprovider 2>&1 | tee "$OUT/gpu_tests.log" | tail -6
 # shellcheck disable=SC2086
 timeout "${BENCH_TIMEOUT:-420}" python -m polarbev bench --json "$OUT/bench.json" --markdown "$OUT/bench.md" \

@@ -5,6 +5,7 @@
 #                 (bench_ops.py --graph-only), BEFORE and this checkout interleaved, each twice.
 #   PART=bench:   bench_ops.py with eager and graph times (this checkout).
 #   PART=all (default): both, after the GPU tests.
+#   bench_train_step.py runs on polarbev.benchmark.training, so BEFORE must be a commit that has it.
 # BEFORE: a source tree of the older commit, e.g. `mkdir .before && git archive HEAD~1 | tar -x -C .before`
 # (git-ignored; carry it to the device machine). Wheels the machine lacks (efficientnet-pytorch) go in .whl/.
 # Usage (repository root, CUDA machine): OUT=/some/dir [BEFORE=.before] [PART=all] bash bench/device_run.sh
