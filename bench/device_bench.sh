@@ -8,14 +8,9 @@ set -uo pipefail
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-bench_out}
 mkdir -p "$OUT"
-if [ -d .whl ]; then
-  for wheel in .whl/*.whl; do  # only what the machine lacks: a carried scikit-learn must not shadow its own
-    module=$(basename "$wheel" | cut -d- -f1 | sed 's/scikit_learn/sklearn/; s/nuscenes_devkit/nuscenes/')
-    python -c "import $module" 2>/dev/null || python -m pip install -q --no-index --no-deps --no-compile --target /tmp/site "$wheel"
-  done
-fi
+source bench/install_wheels.sh
 [ -e polarbev/kernels ] || ln -s ../kernels polarbev/kernels  # pyproject maps kernels/ to polarbev.kernels
-export PYTHONPATH="$(pwd):/tmp/site:${PYTHONPATH:-}" POLARBEV_CACHE=${POLARBEV_CACHE:-/tmp/polarbev-cache}
+export PYTHONPATH="$(pwd):${PYTHONPATH:-}" POLARBEV_CACHE=${POLARBEV_CACHE:-/tmp/polarbev-cache}
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee "$OUT/env.txt"
 python -c "import torch, triton; print('torch', torch.__version__, 'cuda', torch.version.cuda, 'triton', triton.__version__)" | tee -a "$OUT/env.txt"
 timeout "${TEST_TIMEOUT:-300}" python -m pytest -q -m gpu ${GPU_TESTS:-tests/test_inference.py tests/test_kernels_gpu.py} \

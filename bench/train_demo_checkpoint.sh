@@ -11,13 +11,7 @@ STEPS=${STEPS:-4000}
 DATA=${DATA:-/tmp/polarbev-demo-train}
 RUN=${RUN:-/tmp/polarbev-demo-run}
 mkdir -p "$OUT"
-if [ -d .whl ]; then
-  for wheel in .whl/*.whl; do  # only what the machine lacks: a carried scikit-learn must not shadow its own
-    module=$(basename "$wheel" | cut -d- -f1 | sed 's/scikit_learn/sklearn/; s/nuscenes_devkit/nuscenes/')
-    python -c "import $module" 2>/dev/null || python -m pip install -q --no-index --no-deps --no-compile --target /tmp/site "$wheel"
-  done
-  export PYTHONPATH=/tmp/site
-fi
+source bench/install_wheels.sh
 python -m pip install -q -e . --no-deps --no-build-isolation 2>&1 | tail -2
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader | tee "$OUT/env.txt"
 python -c "import torch, triton, numpy; print('torch', torch.__version__, 'triton', triton.__version__, 'numpy', numpy.__version__)" | tee -a "$OUT/env.txt"

@@ -1,7 +1,4 @@
-"""The pytest-benchmark suite: ``pytest bench/ --benchmark-json out.json``.
-
-Tests marked ``gpu`` are skipped without a CUDA device; the CPU case always runs.
-"""
+"""Skip ``gpu``-marked tests (in tests/ and the benchmark suite under bench/) where CUDA is unavailable."""
 
 import pytest
 import torch
