@@ -53,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
         write_results(results, args.json, args.markdown)
 
     if device.type == "cuda":
-        for key, value in suite.gpu_rows(device, quick=args.quick, compile=args.compile).items():
+        for key, value in suite.gpu_rows(device, quick=args.quick).items():
             record(key, value)
         record("stages", suite.stage_breakdown(device))
         record("profile", suite.kernel_profile(device))
@@ -62,5 +62,7 @@ def run(args: argparse.Namespace) -> int:
             record("training", suite.training_rate(device, args.cache_dir, quick=args.quick))
     if not args.no_cpu or device.type == "cpu":
         record("cpu", suite.cpu_rows(quick=args.quick))
+    if args.compile and device.type == "cuda":
+        record("compiled", suite.compiled_rows(device))
     sys.stdout.write(markdown(results))
     return 0

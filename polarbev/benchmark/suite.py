@@ -124,19 +124,23 @@ def kernel_profile(device: torch.device, case: Case = STAGE_CASE, rows: int = 25
     return profiler.key_averages().table(sort_by="cuda_time_total", row_limit=rows, max_name_column_width=90)
 
 
-def gpu_rows(device: torch.device, quick: bool, compile: bool) -> dict[str, list[dict]]:
-    """The batch-1 frame-rate rows and the batch-8 throughput rows (``quick``: 224x480 T = 2 only);
-    ``compile`` adds the compiled engine to the 224x480 T = 2 case (compiling takes a while per shape)."""
+def gpu_rows(device: torch.device, quick: bool) -> dict[str, list[dict]]:
+    """The batch-1 frame-rate rows and the batch-8 throughput rows (``quick``: 224x480 T = 2 only)."""
     fps_cases = FPS_CASES[1:2] if quick else FPS_CASES
     throughput_cases = () if quick else THROUGHPUT_CASES
     result: dict[str, list[dict]] = {"fps": [], "throughput": []}
     for key, cases in (("fps", fps_cases), ("throughput", throughput_cases)):
         for case in cases:
-            compiled = (COMPILED_VARIANT,) if compile and case == STAGE_CASE else ()
-            rows = measure_case(case, GPU_VARIANTS + compiled, device)
+            rows = measure_case(case, GPU_VARIANTS, device)
             result[key] += rows
             print("\n".join(format_row(row) for row in rows), flush=True)
     return result
+
+
+def compiled_rows(device: torch.device, case: Case = STAGE_CASE) -> list[dict]:
+    """The eager float32 kernels and the engine with ``torch.compile`` inside its graph on ``case``
+    (compiling takes a minute or more per shape, so only this case)."""
+    return measure_case(case, ("eager fp32 kernels", COMPILED_VARIANT), device)
 
 
 def cpu_rows(quick: bool) -> list[dict]:
