@@ -52,12 +52,13 @@ def run(args: argparse.Namespace) -> int:
         results[key] = value
         write_results(results, args.json, args.markdown)
 
-    if device.type == "cuda":
-        for key, value in suite.gpu_rows(device, quick=args.quick).items():
-            record(key, value)
+    if device.type == "cuda":  # the targets' figures first, so that a run cut short still has them
+        record("fps", suite.fps_rows(device, quick=args.quick))
+        record("agreement", suite.agreement_rows(device, args.cache_dir))
         record("stages", suite.stage_breakdown(device))
         record("profile", suite.kernel_profile(device))
-        record("agreement", suite.agreement_rows(device, args.cache_dir))
+        if not args.quick:
+            record("throughput", suite.throughput_rows(device))
         if not args.no_training:
             record("training", suite.training_rate(device, args.cache_dir, quick=args.quick))
     if not args.no_cpu or device.type == "cpu":

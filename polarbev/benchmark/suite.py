@@ -124,17 +124,22 @@ def kernel_profile(device: torch.device, case: Case = STAGE_CASE, rows: int = 25
     return profiler.key_averages().table(sort_by="cuda_time_total", row_limit=rows, max_name_column_width=90)
 
 
-def gpu_rows(device: torch.device, quick: bool) -> dict[str, list[dict]]:
-    """The batch-1 frame-rate rows and the batch-8 throughput rows (``quick``: 224x480 T = 2 only)."""
-    fps_cases = FPS_CASES[1:2] if quick else FPS_CASES
-    throughput_cases = () if quick else THROUGHPUT_CASES
-    result: dict[str, list[dict]] = {"fps": [], "throughput": []}
-    for key, cases in (("fps", fps_cases), ("throughput", throughput_cases)):
-        for case in cases:
-            rows = measure_case(case, GPU_VARIANTS, device)
-            result[key] += rows
-            print("\n".join(format_row(row) for row in rows), flush=True)
-    return result
+def fps_rows(device: torch.device, quick: bool) -> list[dict]:
+    """The batch-1 frame-rate rows of every GPU variant (``quick``: 224x480 T = 2 only)."""
+    return _rows(FPS_CASES[1:2] if quick else FPS_CASES, GPU_VARIANTS, device)
+
+
+def throughput_rows(device: torch.device) -> list[dict]:
+    """The batch-8 throughput rows of every GPU variant."""
+    return _rows(THROUGHPUT_CASES, GPU_VARIANTS, device)
+
+
+def _rows(cases: Iterable[Case], variants: tuple[str, ...], device: torch.device) -> list[dict]:
+    rows = []
+    for case in cases:
+        rows += measure_case(case, variants, device)
+        print("\n".join(format_row(row) for row in rows[-len(variants) :]), flush=True)
+    return rows
 
 
 def compiled_rows(device: torch.device, case: Case = STAGE_CASE) -> list[dict]:
@@ -145,11 +150,7 @@ def compiled_rows(device: torch.device, case: Case = STAGE_CASE) -> list[dict]:
 
 def cpu_rows(quick: bool) -> list[dict]:
     """The CPU section: the tiny preset and the default model at batch 1 (``quick``: tiny only)."""
-    rows = []
-    for case in CPU_CASES[:1] if quick else CPU_CASES:
-        rows += measure_case(case, CPU_VARIANTS, torch.device("cpu"))
-        print("\n".join(format_row(row) for row in rows[-len(CPU_VARIANTS) :]), flush=True)
-    return rows
+    return _rows(CPU_CASES[:1] if quick else CPU_CASES, CPU_VARIANTS, torch.device("cpu"))
 
 
 def format_row(row: dict) -> str:
