@@ -221,3 +221,16 @@ def test_gpu_engine_outputs_are_copies_unless_asked_for_views():
     views = optimize(model, images, lidar2img, copy_outputs=False)
     first, second = views(images, lidar2img), views(images, lidar2img)
     assert first["segmentation"].data_ptr() == second["segmentation"].data_ptr()
+
+
+def test_a_half_precision_engine_that_overflows_is_refused():
+    generator, _ = fresh_generator()
+    model = random_model("tiny", generator)
+    images, lidar2img = example_inputs(model, 1, generator)
+    with torch.no_grad():
+        model.heads.segmentation[1].bias.fill_(1e6)  # logits beyond float16's 65504, finite in float32
+    with pytest.raises(ValueError, match="not finite"):
+        optimize(model, images, lidar2img, dtype=torch.float16)
+    assert torch.isfinite(
+        optimize(model, images, lidar2img, dtype=torch.bfloat16)(images, lidar2img)["segmentation"]
+    ).all()

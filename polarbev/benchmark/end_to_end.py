@@ -26,7 +26,7 @@ eager model on the Triton kernels in float32 and under bfloat16 autocast, and th
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
 """A variant name's dtype word -> the dtype."""
 
-COMPILED_VARIANT = "engine bf16 compiled"
+COMPILED_VARIANT = "engine fp16 compiled"
 """The engine with its forward through ``torch.compile`` inside the graph (``polarbev bench --compile``)."""
 
 CPU_VARIANTS = ("eager fp32 reference", "engine fp32")

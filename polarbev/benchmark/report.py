@@ -61,7 +61,7 @@ def markdown(results: dict) -> str:
         training = results["training"]
         lines += ["", "## Training step rate", "", "```", json.dumps(training, indent=2), "```"]
     if results.get("profile"):
-        lines += ["", "## Top kernels of the bfloat16 engine (torch.profiler, 10 forwards)", "", "```"]
+        lines += ["", "## Top kernels of the float16 engine (torch.profiler, 10 forwards)", "", "```"]
         lines += [results["profile"], "```"]
     return "\n".join(lines) + "\n"
 

@@ -30,6 +30,10 @@ from polarbev.model import PolarBEV
 from polarbev.runtime import set_backend
 
 STAGE_CASE = Case("fast_224x480", 2, 1)
+ENGINE_DTYPE = torch.float16
+"""The engine's dtype in the stage breakdown and the profile: float16 keeps the vehicle IoU against
+the eager float32 model at 0.99 where bfloat16's 8-bit mantissa gives about 0.95 (its range is
+enough for PolarBEV's activations; :func:`polarbev.inference.optimize` checks)."""
 TRAINING_SCENES = 10
 TRAINING_SAMPLES_PER_SCENE = 12
 """The synthetic dataset of the training rate and of the agreement sample: 8 train scenes, 96
@@ -77,13 +81,13 @@ def measure_case(case: Case, variants: Iterable[str], device: torch.device) -> l
 
 
 def stage_breakdown(device: torch.device, case: Case = STAGE_CASE) -> dict[str, dict[str, float]]:
-    """Milliseconds per stage of the bfloat16 engine (each stage's own CUDA graph: device time) and
+    """Milliseconds per stage of the float16 engine (each stage's own CUDA graph: device time) and
     of the eager model under bfloat16 autocast (synchronised, host work included)."""
     model = random_model(case, device)
     images, lidar2img = input_sets(case, device, count=1)[0]
-    engine = optimize(model, images, lidar2img, dtype=torch.bfloat16)
+    engine = optimize(model, images, lidar2img, dtype=ENGINE_DTYPE)
     return {
-        "engine bf16 (graph per stage)": engine_breakdown(engine, images, lidar2img),
+        "engine fp16 (graph per stage)": engine_breakdown(engine, images, lidar2img),
         "eager bf16 kernels": eager_breakdown(model, images, lidar2img),
     }
 
@@ -105,14 +109,14 @@ def engine_agreement(
 
 
 def kernel_profile(device: torch.device, case: Case = STAGE_CASE, rows: int = 25) -> str:
-    """``torch.profiler``'s table of the top kernels (device time) of 10 bfloat16 engine forwards,
+    """``torch.profiler``'s table of the top kernels (device time) of 10 float16 engine forwards,
     run outside the graph so that each kernel shows."""
     from torch.profiler import ProfilerActivity, profile
 
     model = random_model(case, device)
     images, lidar2img = input_sets(case, device, count=1)[0]
-    engine = optimize(model, images, lidar2img, dtype=torch.bfloat16, cuda_graph=False)
-    images = images.to(torch.bfloat16)
+    engine = optimize(model, images, lidar2img, dtype=ENGINE_DTYPE, cuda_graph=False)
+    images = images.to(ENGINE_DTYPE)
     with torch.inference_mode():
         for _ in range(3):
             engine.forward_tensors(images, lidar2img)

@@ -84,8 +84,7 @@ class InferenceEngine(nn.Module):
         if compile:
             self.run = torch.compile(self.forward_tensors, dynamic=False)
         self._graphs: dict[tuple[int, int], CapturedCall] = {}
-        if self.cuda_graph:
-            self._graph_for(example_images, example_lidar2img)
+        self._check_range(self(example_images, example_lidar2img))
 
     def _cast(self, dtype: torch.dtype, channels_last: bool) -> None:
         """Weights to ``dtype`` and, with ``channels_last``, 4-D weights to NHWC. The cell centres
@@ -95,6 +94,16 @@ class InferenceEngine(nn.Module):
         self.model.cells = cells
         if channels_last:
             self.model.to(memory_format=torch.channels_last)
+
+    def _check_range(self, outputs: dict[str, object]) -> None:
+        """``ValueError`` when the engine's outputs on the example inputs are not finite while the
+        model's were (the fold check ran them): float16 overflows past 65504, bfloat16 does not."""
+        maps = [outputs["segmentation"], outputs["offset"], outputs["centerness"], outputs["heights"]]
+        if not all(bool(torch.isfinite(value).all()) for value in maps):
+            raise ValueError(
+                f"the {self.dtype} engine's outputs on the example inputs are not finite (an activation beyond "
+                "the dtype's range); use dtype=torch.bfloat16 or torch.float32"
+            )
 
     def _convert(
         self, images: torch.Tensor, lidar2img: torch.Tensor, dtype: torch.dtype

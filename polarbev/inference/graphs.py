@@ -35,6 +35,6 @@ class CapturedCall:
 
     def __call__(self, *inputs: torch.Tensor) -> tuple[torch.Tensor, ...]:
         for static, tensor in zip(self.inputs, inputs, strict=True):
-            static.copy_(tensor, non_blocking=True)
+            static.copy_(tensor)
         self.graph.replay()
         return self.outputs
