@@ -120,7 +120,7 @@ def test_cpu_engine_equals_the_eager_model(config_name):
     images, lidar2img = example_inputs(model, 2, generator)
     state = copy.deepcopy(model.state_dict())
     engine = optimize(model, images[:1], lidar2img[:1])
-    assert not engine.cuda_graph and not engine.channels_last
+    assert not engine.cuda_graph and engine.channels_last
     with torch.no_grad():
         expected = model(images, lidar2img)
     outputs = engine(images, lidar2img)
@@ -187,7 +187,7 @@ def test_gpu_engine_fp32_equals_the_eager_model_and_recaptures_a_new_batch():
 
 
 def check_gpu_engine_fp32():
-    model, engine, images, lidar2img, expected, seed = gpu_engine_case(torch.float32, channels_last=True)
+    model, engine, images, lidar2img, expected, seed = gpu_engine_case(torch.float32)
     assert engine.cuda_graph
     outputs = engine(images, lidar2img)
     for name in ("segmentation", "offset", "centerness", "heights"):

@@ -53,7 +53,7 @@ class InferenceEngine(nn.Module):
         example_lidar2img: torch.Tensor,
         *,
         dtype: torch.dtype | None,
-        channels_last: bool | None,
+        channels_last: bool,
         cuda_graph: bool | None,
         compile: bool,
         copy_outputs: bool,
@@ -68,7 +68,7 @@ class InferenceEngine(nn.Module):
         self.cuda_graph = on_cuda if cuda_graph is None else cuda_graph
         if self.cuda_graph and not on_cuda:
             raise ValueError(f"cuda_graph=True needs a model on a CUDA device, this one is on {self.device}")
-        self.channels_last = on_cuda if channels_last is None else channels_last
+        self.channels_last = channels_last
         self.copy_outputs = copy_outputs
         self.config = model.config
         check_inputs(example_images, example_lidar2img, self.config)
@@ -228,7 +228,7 @@ def optimize(
     example_lidar2img: torch.Tensor,
     *,
     dtype: torch.dtype | None = None,
-    channels_last: bool | None = None,
+    channels_last: bool = True,
     cuda_graph: bool | None = None,
     compile: bool = False,
     copy_outputs: bool = True,
@@ -242,8 +242,8 @@ def optimize(
         dtype: the engine's weights and activations (default: the model's). ``torch.bfloat16`` or
             ``torch.float16`` on a GPU are the fast choices; the cell geometry and the projections
             stay float32.
-        channels_last: NHWC weights and activations (default: on CUDA only, where cuDNN's NHWC
-            kernels are faster).
+        channels_last: NHWC weights and activations (default). Faster on both kinds of device: the
+            default model's CPU forward takes 800 instead of 960 ms on two cores.
         cuda_graph: capture the whole forward in a CUDA graph per input shape (default: on CUDA;
             ``True`` on another device raises ``ValueError``).
         compile: run the forward through ``torch.compile`` (inside the graph when there is one).
