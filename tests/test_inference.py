@@ -223,6 +223,18 @@ def test_gpu_engine_outputs_are_copies_unless_asked_for_views():
     assert first["segmentation"].data_ptr() == second["segmentation"].data_ptr()
 
 
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
+def test_half_precision_engines_keep_the_geometry_in_float32(dtype):
+    generator, _ = fresh_generator()
+    model = random_model("tiny", generator)
+    images, lidar2img = example_inputs(model, 1, generator)
+    engine = optimize(model, images, lidar2img, dtype=dtype)
+    buffers = dict(engine.model.named_buffers())
+    assert set(buffers) == {"cells", "cartesian_indices"}
+    assert all(buffer.dtype == torch.float32 for buffer in buffers.values())
+    assert engine.model.heads.ring_conv.weight.dtype == dtype
+
+
 def test_a_half_precision_engine_that_overflows_is_refused():
     generator, _ = fresh_generator()
     model = random_model("tiny", generator)

@@ -177,3 +177,14 @@ def test_missing_pretrained_path_and_random_init_warning(tmp_path, caplog):
     assert [r.message for r in caplog.records].count(
         "no pretrained encoder weights given: the EfficientNet backbone starts from random init"
     ) == 1
+
+
+def test_a_cast_of_the_whole_model_keeps_the_geometry_float32():
+    model = PolarBEV(cfg.tiny(), weights_from_checkpoint=True).eval()
+    cells, indices = model.cells.clone(), model.cartesian_indices.clone()
+    model.to(torch.bfloat16)
+    assert model.cells.dtype == torch.bfloat16  # what the cast does to every floating buffer
+    images = torch.randn(1, 6, 3, 64, 128, dtype=torch.bfloat16)
+    with torch.no_grad():
+        model(images, ring_rig_lidar2img(6, (64, 128)).unsqueeze(0))
+    assert torch.equal(model.cells, cells) and torch.equal(model.cartesian_indices, indices)

@@ -87,11 +87,10 @@ class InferenceEngine(nn.Module):
         self._check_range(self(example_images, example_lidar2img))
 
     def _cast(self, dtype: torch.dtype, channels_last: bool) -> None:
-        """Weights to ``dtype`` and, with ``channels_last``, 4-D weights to NHWC. The cell centres
-        stay float32: they reach 50 m, which bfloat16 would round by up to 0.25 m."""
-        cells = self.model.cells
+        """Weights to ``dtype`` and, with ``channels_last``, 4-D weights to NHWC; the geometry buffers
+        stay float32 (:meth:`polarbev.PolarBEV.keep_geometry_float32`)."""
         self.model.to(dtype)
-        self.model.cells = cells
+        self.model.keep_geometry_float32()
         if channels_last:
             self.model.to(memory_format=torch.channels_last)
 

@@ -69,14 +69,29 @@ class PolarBEV(nn.Module):
         )
         self.bev_encoder = BEVEncoderDecoder(channels, circular)
         self.heads = Heads(channels, circular)
-        self.register_buffer("cells", query_cell_centres(config), persistent=False)
+        cells, indices = self._geometry()
+        self.register_buffer("cells", cells, persistent=False)
+        self.register_buffer("cartesian_indices", indices, persistent=False)
+
+    def _geometry(self, device: torch.device | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Float32 cell centres (P, 2) metres and, on the polar grid, the fractional (angle, radius)
+        index of every Cartesian cell (X, Y, 2) (None on the rectangular grid), on ``device``
+        (None: the default device, e.g. ``meta`` while building under ``torch.device("meta")``)."""
+        config = self.config
+        indices = None
         if config.grid.kind == "polar":
             indices = cartesian_to_polar_indices(
                 config.bev, config.grid.num_angular, config.grid.num_radial, config.max_radius
-            )
-            self.register_buffer("cartesian_indices", indices, persistent=False)
-        else:
-            self.cartesian_indices = None
+            ).to(device)
+        return query_cell_centres(config).to(device), indices
+
+    def keep_geometry_float32(self) -> None:
+        """Rebuild the geometry buffers in float32 if a cast of the whole model (``model.half()``,
+        ``model.to(torch.bfloat16)``) rounded them: 400 angular bins and 50 m need more than a
+        half-precision mantissa (bfloat16 moves a Cartesian cell's source by up to a bin).
+        ``forward`` calls it; it costs nothing while the buffers are float32."""
+        if self.cells.dtype != torch.float32:
+            self.cells, self.cartesian_indices = self._geometry(self.cells.device)
 
     def to_cartesian(self, grid_map: torch.Tensor) -> torch.Tensor:
         """(B, C, A, R) query-grid map -> (B, C, X, Y) Cartesian map (identity on the rectangular grid)."""
@@ -159,6 +174,7 @@ class PolarBEV(nn.Module):
     def forward(self, images: torch.Tensor, lidar2img: torch.Tensor) -> dict[str, object]:
         stem = self.image_encoder.stem[0].weight  # the first layer the images meet
         check_inputs(images, lidar2img, self.config, stem.dtype, stem.device)
+        self.keep_geometry_float32()
         features = self.encode_images(images).contiguous()
         content, heights, auxiliary = self.iterate(features, lidar2img, self.initial_queries(images.shape[0]))
         polar = self.heads(self.bev_encoder(content))
