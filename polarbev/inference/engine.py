@@ -41,9 +41,9 @@ class InferenceEngine(nn.Module):
     With a CUDA graph, each input shape (B, N) is captured once, on its first call (a second or
     so; the example inputs' shape is captured by :func:`optimize`), and replayed afterwards. The
     capture times cuDNN's convolution algorithms first (``cudnn.benchmark`` for its duration only),
-    so the graph keeps the fastest. The
-    outputs are fresh tensors when ``copy_outputs`` (the default); otherwise they are the graph's
-    static outputs, overwritten by the next call of the same shape.
+    so the graph keeps the fastest. The outputs are fresh tensors when ``copy_outputs`` (the
+    default); otherwise they are the graph's static outputs, overwritten by the next call of the
+    same shape. Host inputs are copied in synchronously, so their buffers may be reused at once.
     """
 
     def __init__(
@@ -107,6 +107,7 @@ class InferenceEngine(nn.Module):
     def _convert(
         self, images: torch.Tensor, lidar2img: torch.Tensor, dtype: torch.dtype
     ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Images in ``dtype`` and float32 calibration, on the engine's device."""
         return images.to(self.device, dtype), lidar2img.to(self.device, torch.float32)
 
     def encode(self, images: torch.Tensor) -> torch.Tensor:
