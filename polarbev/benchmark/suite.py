@@ -30,15 +30,16 @@ from polarbev.model import PolarBEV
 from polarbev.runtime import set_backend
 
 STAGE_CASE = Case("fast_224x480", 2, 1)
+"""The case whose stages are broken down, profiled and compiled."""
 ENGINE_DTYPE = torch.float16
 """The engine's dtype in the stage breakdown and the profile: float16 keeps the vehicle IoU against
-the eager float32 model at 0.99 where bfloat16's 8-bit mantissa gives about 0.95 (its range is
-enough for PolarBEV's activations; :func:`polarbev.inference.optimize` checks)."""
+the eager float32 model at 0.994 even with random weights, where bfloat16's 8-bit mantissa gives
+0.967 (0.994 with trained weights; on the CPU). Its range suffices for PolarBEV's activations, and
+:func:`polarbev.inference.optimize` refuses an engine whose outputs overflow."""
 TRAINING_SCENES = 10
 TRAINING_SAMPLES_PER_SCENE = 12
 """The synthetic dataset of the training rate and of the agreement sample: 8 train scenes, 96
 samples, 12 batches of 8 (the loader's epochs repeat over the timed steps, as in training)."""
-"""The case whose stages are broken down and whose engine output is compared with the eager model's."""
 
 
 def _peak_memory_mib(device: torch.device) -> float | None:
