@@ -129,10 +129,13 @@ def ensure_dataset(root: Path, spec: DatasetSpec, workers: int, progress: bool =
 
 
 def pick_device(name: str) -> torch.device:
-    """``auto``: CUDA when available, else the CPU."""
+    """``auto``: CUDA when available, else the CPU; ``ValueError`` for a CUDA device on a machine without one."""
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
+    device = torch.device(name)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"--device {name}: no CUDA device is available")
+    return device
 
 
 def new_run_dir(parent: Path) -> Path:

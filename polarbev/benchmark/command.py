@@ -12,6 +12,7 @@ import torch
 from polarbev.benchmark import suite
 from polarbev.benchmark.environment import environment
 from polarbev.benchmark.report import markdown, write_results
+from polarbev.demo import pick_device
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -33,18 +34,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def _device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    device = torch.device(name)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"--device {name}: no CUDA device is available")
-    return device
-
-
 def run(args: argparse.Namespace) -> int:
     logging.getLogger("polarbev").setLevel(logging.ERROR)  # random-init warnings of the benchmarked models
-    device = _device(args.device)
+    device = pick_device(args.device)
     torch.backends.cudnn.benchmark = True
     results: dict = {"environment": environment(device)}
 
