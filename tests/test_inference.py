@@ -233,6 +233,11 @@ def test_half_precision_engines_keep_the_geometry_in_float32(dtype):
     assert set(buffers) == {"cells", "cartesian_indices"}
     assert all(buffer.dtype == torch.float32 for buffer in buffers.values())
     assert engine.model.heads.ring_conv.weight.dtype == dtype
+    # every weight tracks its version: a folded bias made in inference mode and then cast keeps an
+    # inference tensor's missing version counter, which broke the cuDNN convs of the GPU graph capture
+    with torch.no_grad():
+        for tensor in [*engine.model.parameters(), *engine.model.buffers()]:
+            tensor.mul_(1)
 
 
 def test_a_half_precision_engine_that_overflows_is_refused():

@@ -206,7 +206,7 @@ def rewrite(model: PolarBEV, images: torch.Tensor, lidar2img: torch.Tensor) -> P
     :data:`FOLD_TOLERANCE` (``RuntimeError`` otherwise).
     """
     rewritten = copy.deepcopy(model).to(images.dtype).eval().requires_grad_(False)
-    with torch.inference_mode(), full_float32():
+    with torch.no_grad(), full_float32():  # not inference mode: folded weights must stay ordinary tensors
         expected = rewritten(images, lidar2img)["segmentation"]
         pairs = fold_batchnorms(rewritten, lambda: rewritten(images, lidar2img))
         folded = rewritten(images, lidar2img)["segmentation"]
