@@ -25,7 +25,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--quick", action="store_true", help="only 224x480 T=2 at batch 1 (and the tiny preset on the CPU)"
     )
     parser.add_argument(
-        "--compile", action="store_true", help="also time the engine with torch.compile inside its graph (224x480, T=2)"
+        "--compile", action="store_true", help="also time the engine through torch.compile (both sizes, T=2)"
     )
     parser.add_argument("--no-training", action="store_true", help="skip the training-step rate")
     parser.add_argument("--no-cpu", action="store_true", help="skip the CPU section")

@@ -46,7 +46,7 @@ def markdown(results: dict) -> str:
         ("fps", "Batch-1 frame rate (synchronised latency per frame, host work included)", "FPS"),
         ("throughput", "Batch-8 throughput", "samples/s"),
         ("cpu", "CPU, batch 1", "FPS"),
-        ("compiled", "The engine through torch.compile (224x480, T = 2, B = 1)", "FPS"),
+        ("compiled", "The engine through torch.compile (T = 2, B = 1)", "FPS"),
     )
     for key, title, unit in sections:
         if results.get(key):

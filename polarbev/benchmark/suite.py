@@ -30,7 +30,9 @@ from polarbev.model import PolarBEV
 from polarbev.runtime import set_backend
 
 STAGE_CASE = Case("fast_224x480", 2, 1)
-"""The case whose stages are broken down, profiled and compiled."""
+"""The case whose stages are broken down and profiled."""
+COMPILED_CASES = (STAGE_CASE, Case("large_448x960", 2, 1))
+"""The cases timed through ``torch.compile`` (``polarbev bench --compile``): both input sizes at T = 2."""
 ENGINE_DTYPE = torch.float16
 """The engine's dtype in the stage breakdown and the profile: float16 keeps the vehicle IoU against
 the eager float32 model at 0.994 even with random weights, where bfloat16's 8-bit mantissa gives
@@ -147,10 +149,14 @@ def _rows(cases: Iterable[Case], variants: tuple[str, ...], device: torch.device
     return rows
 
 
-def compiled_rows(device: torch.device, case: Case = STAGE_CASE) -> list[dict]:
-    """The eager float32 kernels and the engine with ``torch.compile`` inside its graph on ``case``
-    (compiling takes a minute or more per shape, so only this case)."""
-    return measure_case(case, ("eager fp32 kernels", COMPILED_VARIANT), device)
+def compiled_rows(device: torch.device) -> list[dict]:
+    """The eager float32 reference, the float16 engine and the float16 engine with ``torch.compile``
+    inside its graph, at batch 1 with T = 2 on both input sizes (compiling takes a minute or more per
+    shape, so only these)."""
+    rows = []
+    for case in COMPILED_CASES:
+        rows += measure_case(case, ("eager fp32 reference", "engine fp16", COMPILED_VARIANT), device)
+    return rows
 
 
 def cpu_rows(quick: bool) -> list[dict]:
