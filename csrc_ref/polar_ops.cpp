@@ -11,9 +11,17 @@
 // polar_to_cartesian:
 //   polar (B, C, A, R), sample_indices (X, Y, 2) fractional (angular, radial) -> (B, C, X, Y),
 //   angular taps wrap modulo A, the radial index is clamped to [0, R - 1].
+// ring_conv2d (forward only):
+//   x (B, C_in, A, R), weight (C_out, C_in, kh, kw) with odd kh, kw, bias (C_out) or an empty tensor,
+//   residual (B, C_out, A_out, R_out) or an empty tensor, stride >= 1 -> (B, C_out, A_out, R_out),
+//   A_out = (A - 1) / stride + 1, R_out = (R - 1) / stride + 1, pad_h = kh / 2, pad_w = kw / 2.
+//   out[b, o, i, j] = bias[o] + sum_{c, dh, dw} weight[o, c, dh, dw] * x[b, c, a, r] with
+//   a = i stride + dh - pad_h, r = j stride + dw - pad_w; r outside [0, R) adds 0; a wraps modulo A
+//   when circular, else a outside [0, A) adds 0. Then + residual, then ReLU when relu.
 
 #include <torch/extension.h>
 
+#include <algorithm>
 #include <cmath>
 #include <vector>
 
@@ -221,6 +229,65 @@ torch::Tensor polar_to_cartesian_backward(torch::Tensor grad_out, torch::Tensor 
   return grad;
 }
 
+torch::Tensor ring_conv2d_forward(torch::Tensor x, torch::Tensor weight, torch::Tensor bias, torch::Tensor residual,
+                                  int64_t stride, bool relu, bool circular) {
+  TORCH_CHECK(x.dim() == 4, "ring_conv2d_forward: x must be (B, C_in, A, R), got ", x.sizes());
+  TORCH_CHECK(x.size(2) >= 1 && x.size(3) >= 1, "ring_conv2d_forward: x needs A >= 1 and R >= 1, got ", x.sizes());
+  TORCH_CHECK(weight.dim() == 4, "ring_conv2d_forward: weight must be (C_out, C_in, kh, kw), got ", weight.sizes());
+  TORCH_CHECK(weight.size(1) == x.size(1), "ring_conv2d_forward: weight has C_in = ", weight.size(1),
+              " but x has C_in = ", x.size(1));
+  TORCH_CHECK(weight.size(2) % 2 == 1 && weight.size(3) % 2 == 1,
+              "ring_conv2d_forward: weight must have odd kernel sizes, got ", weight.size(2), "x", weight.size(3));
+  TORCH_CHECK(stride >= 1, "ring_conv2d_forward: stride must be >= 1, got ", stride);
+  const int64_t B = x.size(0), C_in = x.size(1), A = x.size(2), R = x.size(3);
+  const int64_t C_out = weight.size(0), kh = weight.size(2), kw = weight.size(3);
+  const int64_t pad_h = kh / 2, pad_w = kw / 2;
+  const int64_t A_out = (A - 1) / stride + 1, R_out = (R - 1) / stride + 1;
+  const bool has_bias = bias.numel() > 0, has_residual = residual.numel() > 0;
+  TORCH_CHECK(!has_bias || (bias.dim() == 1 && bias.size(0) == C_out),
+              "ring_conv2d_forward: bias must be (C_out = ", C_out, ") or empty, got ", bias.sizes());
+  TORCH_CHECK(!has_residual || (residual.dim() == 4 && residual.size(0) == B && residual.size(1) == C_out &&
+                                residual.size(2) == A_out && residual.size(3) == R_out),
+              "ring_conv2d_forward: residual must be (B, C_out, A_out, R_out) = (", B, ", ", C_out, ", ", A_out, ", ",
+              R_out, ") or empty, got ", residual.sizes());
+  const auto xt = x.to(torch::kFloat64).contiguous();                                   // (B, C_in, A, R)
+  const auto wt = weight.to(torch::kFloat64).contiguous();                              // (C_out, C_in, kh, kw)
+  const auto bt = has_bias ? bias.to(torch::kFloat64).contiguous() : bias;              // (C_out,) or empty
+  const auto rt = has_residual ? residual.to(torch::kFloat64).contiguous() : residual;  // (B, C_out, A_out, R_out)
+  auto out = torch::zeros({B, C_out, A_out, R_out}, torch::kFloat64);
+  const double* src = xt.data_ptr<double>();
+  const double* w = wt.data_ptr<double>();
+  double* o = out.data_ptr<double>();
+  for (int64_t b = 0; b < B; ++b) {
+    for (int64_t oc = 0; oc < C_out; ++oc) {
+      for (int64_t i = 0; i < A_out; ++i) {
+        for (int64_t j = 0; j < R_out; ++j) {
+          double acc = has_bias ? bt.data_ptr<double>()[oc] : 0.0;
+          for (int64_t c = 0; c < C_in; ++c) {
+            for (int64_t dh = 0; dh < kh; ++dh) {
+              int64_t a = i * stride + dh - pad_h;
+              if (circular) {
+                a = ((a % A) + A) % A;
+              } else if (a < 0 || a >= A) {
+                continue;
+              }
+              for (int64_t dw = 0; dw < kw; ++dw) {
+                const int64_t r = j * stride + dw - pad_w;
+                if (r < 0 || r >= R) continue;
+                acc += w[((oc * C_in + c) * kh + dh) * kw + dw] * src[((b * C_in + c) * A + a) * R + r];
+              }
+            }
+          }
+          const int64_t q = ((b * C_out + oc) * A_out + i) * R_out + j;
+          if (has_residual) acc += rt.data_ptr<double>()[q];
+          o[q] = relu ? std::max(acc, 0.0) : acc;
+        }
+      }
+    }
+  }
+  return out;
+}
+
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
@@ -228,4 +295,5 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("polar_sample_backward", &polar_sample_backward);
   m.def("polar_to_cartesian_forward", &polar_to_cartesian_forward);
   m.def("polar_to_cartesian_backward", &polar_to_cartesian_backward);
+  m.def("ring_conv2d_forward", &ring_conv2d_forward);
 }

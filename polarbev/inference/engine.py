@@ -14,6 +14,7 @@ from polarbev.inference.folding import fold_batchnorms
 from polarbev.inference.graphs import CapturedCall
 from polarbev.inference.heads import MergedHeads, split_heads
 from polarbev.model import PolarBEV
+from polarbev.model.ring_layers import fuse_epilogues
 from polarbev.model.validation import check_inputs
 
 LOGGER = logging.getLogger(__name__)
@@ -198,8 +199,9 @@ def full_float32() -> Iterator[None]:
 
 def rewrite(model: PolarBEV, images: torch.Tensor, lidar2img: torch.Tensor) -> PolarBEV:
     """An eval-mode copy of ``model`` in the dtype of ``images`` with its BatchNorms folded into the
-    convolutions before them, the three heads merged (:class:`MergedHeads`) and no auxiliary heads;
-    ``model`` is untouched.
+    convolutions before them, the ring convs' ReLUs and residual adds in their epilogues
+    (:func:`polarbev.model.ring_layers.fuse_epilogues`), the three heads merged
+    (:class:`MergedHeads`) and no auxiliary heads; ``model`` is untouched.
 
     ``images`` and ``lidar2img`` (float32 or float64, on the model's device) drive the search for conv-BN
     pairs, and the folded copy must reproduce the original's segmentation logits on them within
@@ -209,6 +211,7 @@ def rewrite(model: PolarBEV, images: torch.Tensor, lidar2img: torch.Tensor) -> P
     with torch.no_grad(), full_float32():  # not inference mode: folded weights must stay ordinary tensors
         expected = rewritten(images, lidar2img)["segmentation"]
         pairs = fold_batchnorms(rewritten, lambda: rewritten(images, lidar2img))
+        fused = fuse_epilogues(rewritten)
         folded = rewritten(images, lidar2img)["segmentation"]
     change = float((folded - expected).abs().max() / expected.abs().max().clamp_min(1e-12))
     if not change <= FOLD_TOLERANCE:
@@ -216,7 +219,13 @@ def rewrite(model: PolarBEV, images: torch.Tensor, lidar2img: torch.Tensor) -> P
             f"folding {len(pairs)} BatchNorms changed the segmentation logits by {change:.2e} (relative), more than "
             f"{FOLD_TOLERANCE:g}: a folded convolution's output must have another reader"
         )
-    LOGGER.info("folded %d BatchNorms into their convolutions (logits changed by %.1e relative)", len(pairs), change)
+    LOGGER.info(
+        "folded %d BatchNorms into their convolutions and fused %d ring-conv epilogues (logits changed by %.1e "
+        "relative)",
+        len(pairs),
+        fused,
+        change,
+    )
     rewritten.heads = MergedHeads(rewritten.heads)
     rewritten.auxiliary_heads = nn.ModuleList()
     return rewritten

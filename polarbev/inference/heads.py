@@ -15,10 +15,11 @@ HEAD_CHANNELS = {"segmentation": slice(0, 2), "offset": slice(2, 4), "centerness
 class MergedHeads(nn.Module):
     """:class:`polarbev.model.bev_encoder.Heads` with its BatchNorms folded, as two convolutions.
 
-    The three 3x3 ring convs read the same input, so they become one ring conv with 3C outputs;
-    the three 1x1 convs become one 1x1 conv from 3C to 5 channels whose weight is block-diagonal
-    (each head reads only its own C channels, so the zeros add nothing). Forward: (B, C, A, R) ->
-    (B, 5, A, R) stacked as :data:`HEAD_CHANNELS`, centerness already through its sigmoid.
+    The three 3x3 ring convs read the same input, so they become one ring conv with 3C outputs
+    and the ReLU in its epilogue; the three 1x1 convs become one 1x1 conv from 3C to 5 channels
+    whose weight is block-diagonal (each head reads only its own C channels, so the zeros add
+    nothing). Forward: (B, C, A, R) -> (B, 5, A, R) stacked as :data:`HEAD_CHANNELS`, centerness
+    already through its sigmoid.
     """
 
     def __init__(self, heads: Heads) -> None:
@@ -28,6 +29,7 @@ class MergedHeads(nn.Module):
         first = convs[0]
         channels = first.in_channels
         self.ring_conv = RingConv2d(channels, 3 * channels, 3, circular=first.circular)
+        self.ring_conv.relu = True
         self.project = nn.Conv2d(3 * channels, 5, 1)
         with torch.no_grad():
             self.ring_conv.weight.copy_(torch.cat([conv.weight for conv in convs]))
@@ -47,7 +49,7 @@ class MergedHeads(nn.Module):
         return conv
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        stacked = self.project(torch.relu(self.ring_conv(x)))
+        stacked = self.project(self.ring_conv(x))
         stacked[:, HEAD_CHANNELS["centerness"]].sigmoid_()
         return stacked
 

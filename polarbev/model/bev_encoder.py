@@ -6,7 +6,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from polarbev.model.ring_layers import RingBasicBlock, RingConv2d, RingConvBNReLU, RingUpsampleAdd
+from polarbev.model.ring_layers import RingBasicBlock, RingConvBNReLU, RingUpsampleAdd
 
 
 def resnet_layer(in_channels: int, out_channels: int, stride: int, circular: bool) -> nn.Sequential:
@@ -23,11 +23,7 @@ class BEVEncoderDecoder(nn.Module):
 
     def __init__(self, channels: int, circular: bool) -> None:
         super().__init__()
-        self.stem = nn.Sequential(
-            RingConv2d(channels, 64, 7, stride=2, bias=False, circular=circular),
-            nn.BatchNorm2d(64),
-            nn.ReLU(inplace=True),
-        )
+        self.stem = RingConvBNReLU(channels, 64, circular, kernel_size=7, stride=2)
         self.layer1 = resnet_layer(64, 64, 1, circular)
         self.layer2 = resnet_layer(64, 128, 2, circular)
         self.layer3 = resnet_layer(128, 256, 2, circular)

@@ -16,7 +16,9 @@ class RingConv2d(nn.Conv2d):
     """``nn.Conv2d`` with 'same' padding, circular along dim -2 when ``circular``.
 
     Input (B, C_in, A, R); output (B, C_out, ceil(A / stride), ceil(R / stride)). Parameters
-    and their initialisation are those of ``nn.Conv2d``; the padding is done by the op.
+    and their initialisation are those of ``nn.Conv2d``; the padding is done by the op. ``relu``
+    (False unless :func:`fuse_epilogues` set it) and a ``residual`` passed to ``forward`` run in
+    the op's epilogue: ``relu(conv(x) + residual)``.
     """
 
     def __init__(
@@ -30,23 +32,39 @@ class RingConv2d(nn.Conv2d):
     ) -> None:
         super().__init__(in_channels, out_channels, kernel_size, stride=stride, bias=bias)
         self.circular = circular
+        self.relu = False
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return ops.ring_conv2d(x, self.weight, self.bias, stride=self.stride[0], circular=self.circular)
+    def forward(self, x: torch.Tensor, residual: torch.Tensor | None = None) -> torch.Tensor:
+        return ops.ring_conv2d(
+            x, self.weight, self.bias, stride=self.stride[0], residual=residual, relu=self.relu, circular=self.circular
+        )
 
     def extra_repr(self) -> str:
-        return super().extra_repr() + f", circular={self.circular}"
+        return super().extra_repr() + f", circular={self.circular}" + (", relu=True" if self.relu else "")
+
+
+def _expect_folded(owner: nn.Module, *norms: nn.Module) -> None:
+    if not all(isinstance(norm, nn.Identity) for norm in norms):
+        raise ValueError(f"fusing the epilogues of {type(owner).__name__} needs its BatchNorms folded first")
 
 
 class RingConvBNReLU(nn.Sequential):
-    """Ring 3x3 conv (no bias) -> BatchNorm -> ReLU."""
+    """Ring conv (no bias) -> BatchNorm -> ReLU; 3x3 stride 1 unless told otherwise."""
 
-    def __init__(self, in_channels: int, out_channels: int, circular: bool) -> None:
+    def __init__(
+        self, in_channels: int, out_channels: int, circular: bool, kernel_size: int = 3, stride: int = 1
+    ) -> None:
         super().__init__(
-            RingConv2d(in_channels, out_channels, 3, bias=False, circular=circular),
+            RingConv2d(in_channels, out_channels, kernel_size, stride=stride, bias=False, circular=circular),
             nn.BatchNorm2d(out_channels),
             nn.ReLU(inplace=True),
         )
+
+    def fuse_epilogue(self) -> None:
+        """With the BatchNorm folded into the conv (an ``nn.Identity``), move the ReLU into the conv's epilogue."""
+        _expect_folded(self, self[1])
+        self[0].relu = True
+        self[2] = nn.Identity()
 
 
 class RingBasicBlock(nn.Module):
@@ -64,11 +82,33 @@ class RingBasicBlock(nn.Module):
             self.downsample = nn.Sequential(
                 nn.Conv2d(in_channels, out_channels, 1, stride=stride, bias=False), nn.BatchNorm2d(out_channels)
             )
+        self.epilogues_fused = False
+
+    def fuse_epilogues(self) -> None:
+        """With both BatchNorms folded (``nn.Identity``), run the ReLUs and the shortcut's add in the
+        convs' epilogues: ``conv2(relu(conv1(x)), residual=shortcut)`` with ReLU, two ops in all."""
+        _expect_folded(self, self.bn1, self.bn2)
+        self.conv1.relu = self.conv2.relu = True
+        self.epilogues_fused = True
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.epilogues_fused:
+            return self.conv2(self.conv1(x), residual=self.downsample(x))
         out = torch.relu(self.bn1(self.conv1(x)))
         out = self.bn2(self.conv2(out))
         return torch.relu(out + self.downsample(x))
+
+
+def fuse_epilogues(model: nn.Module) -> int:
+    """Fuse the epilogues of every :class:`RingConvBNReLU` and :class:`RingBasicBlock` in ``model``
+    (whose BatchNorms must be folded), in place; returns how many modules changed."""
+    fusable = [module for module in model.modules() if isinstance(module, RingConvBNReLU | RingBasicBlock)]
+    for module in fusable:
+        if isinstance(module, RingConvBNReLU):
+            module.fuse_epilogue()
+        else:
+            module.fuse_epilogues()
+    return len(fusable)
 
 
 def linear_resize_taps(

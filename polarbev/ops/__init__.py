@@ -10,7 +10,7 @@ pure-torch reference otherwise or under ``POLARBEV_BACKEND=reference`` /
 
 from polarbev.ops.polar_sample import polar_sample
 from polarbev.ops.polar_to_cartesian import polar_to_cartesian
-from polarbev.reference.ring_conv2d import ring_conv2d
+from polarbev.ops.ring_conv2d import ring_conv2d
 from polarbev.runtime import backend, deterministic, set_backend, set_deterministic
 
 __all__ = [

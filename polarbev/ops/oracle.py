@@ -1,7 +1,8 @@
 """Build and load the C++ oracle of the fused ops (``csrc_ref/``), for tests only.
 
 The oracle is a scalar float64 implementation of ``polar_sample`` and ``polar_to_cartesian``
-(forward and backward), independent of both the pure-torch reference and the Triton kernels.
+(forward and backward) and of ``ring_conv2d`` (forward only), independent of both the pure-torch
+reference and the Triton kernels.
 It is compiled on first use with :func:`torch.utils.cpp_extension.load` and cached per torch
 version under ``$POLARBEV_CACHE`` (default ``~/.cache/polarbev``), so later runs only load it.
 It needs a source checkout (the ``.cpp`` files are not installed) and a C++ compiler.
@@ -35,6 +36,12 @@ def load_oracle() -> ModuleType:
             -> [grad_features (B, N, Hf, Wf, C), grad_heights (B, P), grad_camera_weights (B, P, N) or empty]
         polar_to_cartesian_forward(polar, sample_indices) -> (B, C, X, Y)
         polar_to_cartesian_backward(grad_out, sample_indices, A, R) -> (B, C, A, R)
+        ring_conv2d_forward(x, weight, bias_or_empty, residual_or_empty, stride, relu, circular)
+            -> (B, C_out, A_out, R_out); x (B, C_in, A, R), weight (C_out, C_in, kh, kw) with odd kh, kw,
+            bias (C_out,), residual (B, C_out, A_out, R_out), A_out = (A - 1) // stride + 1, likewise R_out;
+            'same' padding kh // 2, kw // 2: the angular axis wraps modulo A when circular (else zeros),
+            the radial axis is zero-padded; + residual, then ReLU when relu. Equals
+            :func:`polarbev.reference.ring_conv2d`.
     """
     missing = [str(path) for path in SOURCES if not path.is_file()]
     if missing:
