@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
-# The GPU run of the end-to-end benchmark: the GPU tests of the engine and the kernels, then
-# `polarbev bench` (every case, the stage breakdown, agreement, profile, training rate, CPU section),
-# then, with SUITE=1, the pytest-benchmark suite. Everything goes under $OUT.
-# Usage (repository root, CUDA machine): OUT=/some/dir [BENCH_ARGS="--compile"] [SUITE=1] bash bench/device_bench.sh
+# The GPU run of the benchmarks: the GPU tests of the engine and the kernels, then, with RING=1, the
+# fused ring-conv benchmark (python -m polarbev.benchmark.ring_conv), then `polarbev bench` (every case,
+# the stage breakdown, agreement, profile, training rate, CPU section), then, with SUITE=1, the
+# pytest-benchmark suite. Everything goes under $OUT.
+# Usage (repository root, CUDA machine):
+#   OUT=/some/dir [BENCH_ARGS="--compile"] [RING=1] [SUITE=1] [GPU_TESTS="tests/x.py -k y"] bash bench/device_bench.sh
 # Wheels of packages the machine lacks (efficientnet-pytorch, nuscenes-devkit, ...) may lie in .whl/.
 set -uo pipefail
 export PYTHONUNBUFFERED=1
@@ -15,6 +17,10 @@ nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | 
 python -c "import torch, triton; print('torch', torch.__version__, 'cuda', torch.version.cuda, 'triton', triton.__version__)" | tee -a "$OUT/env.txt"
 timeout "${TEST_TIMEOUT:-300}" python -m pytest -q -m gpu ${GPU_TESTS:-tests/test_inference.py tests/test_kernels_gpu.py} \
   -p no:cacheprovider 2>&1 | tee "$OUT/gpu_tests.log" | tail -6
+if [ "${RING:-0}" = 1 ]; then
+  timeout "${RING_TIMEOUT:-240}" python -m polarbev.benchmark.ring_conv --json "$OUT/ring_conv.json" \
+    --markdown "$OUT/ring_conv.md" 2>&1 | tee "$OUT/ring_conv.log" | tail -4
+fi
 # shellcheck disable=SC2086
 timeout "${BENCH_TIMEOUT:-420}" python -m polarbev bench --json "$OUT/bench.json" --markdown "$OUT/bench.md" \
   ${BENCH_ARGS:-} 2>&1 | tee "$OUT/bench.log" | grep -v "^|"

@@ -110,3 +110,77 @@ def test_polar_to_cartesian_kernel_path_names_the_wrong_argument(name):
     call, message = bad_polar_to_cartesian_calls("cuda")[name]
     with pytest.raises(ValueError, match="^" + re.escape(message)):
         call(ops.polar_to_cartesian)
+
+
+@pytest.fixture(scope="module")
+def ring_conv_layers():
+    """Every ring-conv shape of the default model (engine forward at 224x480, batch 1)."""
+    from polarbev.benchmark import ring_conv
+
+    device = torch.device("cuda")
+    model = ring_conv.random_model(ring_conv.CASE, device)
+    images, lidar2img = ring_conv.input_sets(ring_conv.CASE, device, count=1)[0]
+    return list(ring_conv.ring_conv_layers(model, images, lidar2img))
+
+
+RING_TOLERANCE = {"fp32": 1e-5, "tf32": 5e-4, "fp16": 1e-2, "bf16": 1e-2}
+RING_DTYPES = {"fp32": torch.float32, "tf32": torch.float32, "fp16": torch.float16, "bf16": torch.bfloat16}
+
+
+@pytest.mark.parametrize("precision", list(RING_DTYPES))
+@pytest.mark.parametrize("batch", [1, 2])
+def test_ring_conv2d_matches_float64_reference_at_every_layer_shape(ring_conv_layers, batch, precision):
+    """Every layer of the model with its fused epilogue (bias, residual where the engine adds one,
+    ReLU), inputs channels-last, against the float64 reference of the same rounded inputs."""
+    dtype = RING_DTYPES[precision]
+    generator, seed = fresh_generator()
+    previous = torch.backends.cudnn.allow_tf32
+    torch.backends.cudnn.allow_tf32 = precision == "tf32"
+    try:
+        for layer in ring_conv_layers:
+            out_size = ((layer.angular - 1) // layer.stride + 1, (layer.radial - 1) // layer.stride + 1)
+            x = torch.randn(batch, layer.in_channels, layer.angular, layer.radial, generator=generator)
+            weight = torch.randn(
+                layer.out_channels, layer.in_channels, layer.kernel_size, layer.kernel_size, generator=generator
+            )
+            weight = weight / (layer.in_channels * layer.kernel_size**2) ** 0.5
+            bias = torch.randn(layer.out_channels, generator=generator)
+            residual = (
+                torch.randn(batch, layer.out_channels, *out_size, generator=generator) if layer.residual else None
+            )
+            args = [t if t is None else t.to("cuda", dtype) for t in (x, weight, bias, residual)]
+            args[0] = args[0].contiguous(memory_format=torch.channels_last)
+            out = ops.ring_conv2d(args[0], args[1], args[2], layer.stride, args[3], layer.relu, layer.circular)
+            expected = reference.ring_conv2d(
+                *(t if t is None else t.double() for t in args[:3]), stride=layer.stride,
+                residual=None if args[3] is None else args[3].double(), relu=layer.relu, circular=layer.circular,
+            )  # fmt: skip
+            assert out.dtype == dtype and out.shape == expected.shape and not out.isnan().any(), layer.label
+            error = relative_error(out, expected)
+            assert error <= RING_TOLERANCE[precision], f"{layer.label} {error=:.2e} seed={seed}"
+    finally:
+        torch.backends.cudnn.allow_tf32 = previous
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=str)
+def test_ring_conv2d_gradients_match_the_reference_on_the_gpu(dtype):
+    """The kernel's forward and the shared backward against the float64 reference, stride 1 and 2,
+    residual and ReLU in the epilogue, at a layer-2-like shape."""
+    generator, seed = fresh_generator()
+    for stride, circular in ((1, True), (2, True), (1, False)):
+        shapes = {"x": (2, 64, 200, 50), "weight": (128, 64, 3, 3), "bias": (128,)}
+        tensors = {name: torch.randn(shape, generator=generator) for name, shape in shapes.items()}
+        tensors["weight"] /= 24.0
+        tensors["residual"] = torch.randn(2, 128, (200 - 1) // stride + 1, (50 - 1) // stride + 1, generator=generator)
+        grad_out = torch.randn_like(tensors["residual"])
+        results = {}
+        for name, cast in (("kernel", dtype), ("reference", torch.float64)):
+            leaves = {key: value.to("cuda", cast).requires_grad_() for key, value in tensors.items()}
+            function = ops.ring_conv2d if name == "kernel" else reference.ring_conv2d
+            out = function(leaves["x"], leaves["weight"], leaves["bias"], stride, leaves["residual"], True, circular)
+            grads = torch.autograd.grad(out, list(leaves.values()), grad_out.to("cuda", cast))
+            results[name] = dict(zip(leaves, grads, strict=True))
+        tolerance = 1e-2 if dtype == torch.bfloat16 else 5e-4  # tf32 in cuDNN's gradient convolutions
+        for key, grad in results["kernel"].items():
+            error = relative_error(grad, results["reference"][key])
+            assert error <= tolerance, f"grad {key} stride={stride} circular={circular} {error=:.2e} seed={seed}"

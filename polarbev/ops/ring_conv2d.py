@@ -35,6 +35,19 @@ def _wants_gradient(*tensors: torch.Tensor | None) -> bool:
     return torch.is_grad_enabled() and any(tensor is not None and tensor.requires_grad for tensor in tensors)
 
 
+def _autocast(*tensors: torch.Tensor | None) -> list[torch.Tensor | None]:
+    """Under ``torch.autocast`` for the tensors' device, the floating-point ones in the autocast dtype
+    (what autocast does for ``conv2d``, residual included); unchanged otherwise."""
+    first = tensors[0]
+    if not isinstance(first, torch.Tensor):
+        return list(tensors)
+    device = first.device.type
+    if not torch.amp.is_autocast_available(device) or not torch.is_autocast_enabled(device):
+        return list(tensors)
+    dtype = torch.get_autocast_dtype(device)
+    return [t.to(dtype) if isinstance(t, torch.Tensor) and t.is_floating_point() else t for t in tensors]
+
+
 def ring_conv2d(
     x: torch.Tensor,
     weight: torch.Tensor,
@@ -48,11 +61,13 @@ def ring_conv2d(
 
     Arguments and result as :func:`polarbev.reference.ring_conv2d`. Backend ``auto`` runs the
     registered op (Triton kernel) on CUDA tensors when no gradient is wanted, and in training as
-    :data:`KERNEL_IN_TRAINING` says; backend ``triton`` always runs it; ``reference`` never.
+    :data:`KERNEL_IN_TRAINING` says; backend ``triton`` always runs it; ``reference`` never. Under
+    ``torch.autocast`` every floating-point argument is cast to the autocast dtype first.
 
     Raises:
         ValueError: an argument of the wrong shape or device.
     """
+    x, weight, bias, residual = _autocast(x, weight, bias, residual)
     use_op = runtime.use_kernels(x)
     if use_op and runtime.backend() == "auto" and _wants_gradient(x, weight, bias, residual):
         use_op = KERNEL_IN_TRAINING

@@ -20,7 +20,7 @@ def check_ring_conv2d_inputs(
 ) -> None:
     """The one argument check of ``ring_conv2d``: shapes as in :func:`ring_conv2d`, odd kernel sizes,
     ``stride`` >= 1, with ``circular`` an angular axis of at least the padding (kh // 2 rows), one
-    device; a ``ValueError`` naming the argument otherwise."""
+    device and one dtype; a ``ValueError`` naming the argument otherwise."""
     op = "ring_conv2d"
     batch, in_channels, num_angular, num_radial = expect_shape(
         op, "x", x, [("B", None), ("C_in", None), ("A", None), ("R", None)]
@@ -44,6 +44,9 @@ def check_ring_conv2d_inputs(
         dims = [("B", batch), ("C_out", out_channels), ("A_out", out_size[0]), ("R_out", out_size[1])]
         expect_shape(op, "residual", residual, dims)
     expect_same_device(op, ("x", x), ("weight", weight), ("bias", bias), ("residual", residual))
+    for name, tensor in (("weight", weight), ("bias", bias), ("residual", residual)):
+        if tensor is not None and tensor.dtype != x.dtype:
+            raise ValueError(f"{op}: {name} must have x's dtype {x.dtype}, got {tensor.dtype}")
 
 
 def circular_pad_angular(x: torch.Tensor, pad: int) -> torch.Tensor:
