@@ -22,13 +22,11 @@ _CONFIGS = [
     triton.Config({"BLOCK_M": 128, "BLOCK_N": 64, "BLOCK_K": 32}, num_warps=4, num_stages=4),
     triton.Config({"BLOCK_M": 128, "BLOCK_N": 128, "BLOCK_K": 32}, num_warps=8, num_stages=3),
     triton.Config({"BLOCK_M": 64, "BLOCK_N": 64, "BLOCK_K": 64}, num_warps=4, num_stages=3),
-    triton.Config({"BLOCK_M": 128, "BLOCK_N": 64, "BLOCK_K": 64}, num_warps=4, num_stages=3),
-    triton.Config({"BLOCK_M": 64, "BLOCK_N": 128, "BLOCK_K": 32}, num_warps=4, num_stages=4),
-    triton.Config({"BLOCK_M": 64, "BLOCK_N": 32, "BLOCK_K": 32}, num_warps=4, num_stages=4),
 ]
-"""Tile candidates: 128-cell tiles fill the tensor cores for the many-cell maps at 400x100 and
-200x50; 64-cell tiles keep enough programs in flight for the small ones (100x25, 50x13); BLOCK_N
-64 suits C_out = 64 and 128/256 split evenly; the 32-channel tile serves the 32-channel tiny model."""
+"""Tile candidates: 128-cell tiles fill the tensor cores on the many-cell maps (400x100, 200x50),
+64-cell tiles keep enough programs in flight on the small ones (100x25, 50x13); BLOCK_N 64 suits
+C_out = 64 and 128 suits 128/192/256. Few candidates on purpose: every one is compiled for each
+kernel size, stride and epilogue the model uses."""
 
 
 @triton.autotune(configs=tuning_configs(_CONFIGS), key=["M", "C_in", "C_out", "KH", "KW", "STRIDE"])

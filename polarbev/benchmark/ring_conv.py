@@ -157,13 +157,13 @@ def relative_difference(out: torch.Tensor, expected: torch.Tensor) -> float:
     return float((out.float() - expected.float()).norm() / expected.float().norm().clamp_min(1e-12))
 
 
-def layer_rows(device: torch.device) -> list[dict]:
+def layer_rows(device: torch.device, dtypes: dict[str, torch.dtype] = DTYPES) -> list[dict]:
     """Section **layers**: per shape and dtype, the device ms of (a), (b), (c) and (c)'s difference from (a)."""
     model = random_model(CASE, device)
     images, lidar2img = input_sets(CASE, device, count=1)[0]
     rows = []
     for layer, calls in ring_conv_layers(model, images, lidar2img).items():
-        for name, dtype in DTYPES.items():
+        for name, dtype in dtypes.items():
             tensors = layer_tensors(layer, dtype, device)
             inputs = (tensors["x"],)
             with torch.inference_mode():
@@ -300,13 +300,16 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--json", metavar="PATH", help="write every figure here as JSON (atomically)")
     parser.add_argument("--markdown", metavar="PATH", help="also write the tables here (atomically)")
+    parser.add_argument("--quick", action="store_true", help="the per-layer section in float16 only")
     args = parser.parse_args(argv)
     if not torch.cuda.is_available():
         parser.error("the ring-conv benchmark needs a CUDA device")
     device = torch.device("cuda")
     torch.backends.cudnn.benchmark = True
     results: dict = {"environment": environment(device)}
-    for key, section in (("bev", bev_rows), ("training", training_rows), ("layers", layer_rows)):
+    layer_dtypes = {"fp16": torch.float16} if args.quick else DTYPES
+    sections = {"bev": bev_rows, "training": training_rows, "layers": lambda d: layer_rows(d, layer_dtypes)}
+    for key, section in sections.items():
         results[key] = section(device)
         if args.json:
             atomic_write_text(args.json, json.dumps(results, indent=2))
