@@ -7,6 +7,7 @@ kernel output starts as NaN) set; the parent process only launches it and checks
 Small shapes, float32 and float16 (the interpreter has no bf16 maths and no fp16 atomics).
 """
 
+import itertools
 import math
 import os
 import re
@@ -34,6 +35,7 @@ if not INTERPRETING:
 else:
     from polarbev.kernels import polar_sample as sample_kernels
     from polarbev.kernels import polar_to_cartesian as resample_kernels
+    from polarbev.kernels import ring_conv2d as ring_kernels
 
     from polarbev import ops, reference
     from polarbev.ops.oracle import load_oracle
@@ -63,7 +65,11 @@ else:
         ops.set_deterministic(None)
 
     def test_kernels_are_interpreted_and_outputs_poisoned():
-        kernels = (sample_kernels._polar_sample_fwd_kernel, resample_kernels._polar_to_cartesian_fwd_kernel)
+        kernels = (
+            sample_kernels._polar_sample_fwd_kernel,
+            resample_kernels._polar_to_cartesian_fwd_kernel,
+            ring_kernels._ring_conv2d_fwd_kernel,
+        )
         for kernel in kernels:
             while type(kernel).__name__ in ("Autotuner", "Heuristics"):
                 kernel = kernel.fn
@@ -212,3 +218,201 @@ else:
         backward_args = (torch.randn(1, 3, 5, 4), indices, [1, 3, 6, 4], torch.float32)
         for deterministic in (False, True):
             torch.library.opcheck(torch.ops.polarbev.polar_to_cartesian_backward, (*backward_args, deterministic))
+
+    # ring_conv2d: the kernel's single interpreter tile is BLOCK_M 128 x BLOCK_N 64 x BLOCK_K 32, so
+    # these shapes leave partial blocks everywhere and the last one spans several of each.
+    RING_SHAPES = {
+        # name: (batch, C_in, C_out, (kh, kw), (A, R))
+        "k1_c5_o6": (2, 5, 6, (1, 1), (9, 7)),
+        "k3_c20_o33": (2, 20, 33, (3, 3), (9, 7)),
+        "k7_c5_o6": (2, 5, 6, (7, 7), (9, 7)),
+        "k3x5_c20_o33": (2, 20, 33, (3, 5), (9, 7)),
+        "k7_c5_o6_a4": (2, 5, 6, (7, 7), (4, 7)),  # the wrap pad of 3 rows is close to A = 4
+        "k7_c5_o6_a3": (1, 5, 6, (7, 7), (3, 5)),  # pad = A: every row is wrapped in on both sides
+        "k3_c40_o70_a13_r11": (1, 40, 70, (3, 3), (13, 11)),  # 2 M blocks (at stride 1), 2 N blocks, 2 K chunks
+    }
+    RING_EPILOGUES = list(itertools.product([False, True], repeat=3))  # (bias, residual, relu)
+
+    def ring_inputs(shape, stride, dtype, generator):
+        """x, weight, bias and residual of a ``RING_SHAPES`` entry in ``dtype`` (contiguous)."""
+        batch, in_channels, out_channels, kernel, (angular, radial) = shape
+        out_size = ((angular - 1) // stride + 1, (radial - 1) // stride + 1)
+        scale = 1 / math.sqrt(in_channels * kernel[0] * kernel[1])  # outputs of about unit size
+        x = torch.randn(batch, in_channels, angular, radial, generator=generator)
+        weight = torch.randn(out_channels, in_channels, *kernel, generator=generator) * scale
+        bias = torch.randn(out_channels, generator=generator)
+        residual = torch.randn(batch, out_channels, *out_size, generator=generator)
+        return tuple(t.to(dtype) for t in (x, weight, bias, residual))
+
+    def check_ring_conv2d(oracle, inputs, stride, epilogue, circular, channels_last, label):
+        """``ops.ring_conv2d`` (the kernel) on ``inputs`` against the float64 reference and the oracle."""
+        x, weight, bias, residual = inputs
+        with_bias, with_residual, relu = epilogue
+        if channels_last:
+            x, weight, residual = (t.contiguous(memory_format=torch.channels_last) for t in (x, weight, residual))
+        bias, residual = (bias if with_bias else None), (residual if with_residual else None)
+        out = ops.ring_conv2d(x, weight, bias, stride=stride, residual=residual, relu=relu, circular=circular)
+        expected = reference.ring_conv2d(
+            x.double(),
+            weight.double(),
+            None if bias is None else bias.double(),
+            stride=stride,
+            residual=None if residual is None else residual.double(),
+            relu=relu,
+            circular=circular,
+        )
+        empty = torch.empty(0)
+        extras = (empty if bias is None else bias, empty if residual is None else residual)
+        from_oracle = oracle.ring_conv2d_forward(x, weight, *extras, stride, relu, circular)
+        label = f"{label} bias={with_bias} residual={with_residual} relu={relu} channels_last={channels_last}"
+        assert out.shape == expected.shape and out.dtype == x.dtype, label
+        assert out.is_contiguous(memory_format=torch.channels_last), label  # the layout the fake states
+        assert not out.isnan().any(), f"unwritten (poisoned) outputs: {label}"
+        assert expected.abs().sum() > 0, label
+        tolerance = TOLERANCE[x.dtype]
+        assert relative_error(out, expected) <= tolerance, label
+        assert relative_error(out, from_oracle) <= tolerance, label
+        assert relative_error(from_oracle, expected) <= 1e-12, label
+
+    RING_FORWARD_CASES = [
+        pytest.param(name, stride, circular, dtype, id=f"{name}-s{stride}-{'circular' if circular else 'zeros'}-{tag}")
+        for name in RING_SHAPES
+        for stride, circular, dtype, tag in [
+            (1, True, torch.float32, "fp32"),
+            (1, False, torch.float32, "fp32"),
+            (2, True, torch.float32, "fp32"),
+            (2, False, torch.float32, "fp32"),
+            (1, False, torch.float16, "fp16"),  # float16 changes no indexing: half of the grid
+            (2, True, torch.float16, "fp16"),
+        ]
+    ]
+
+    @pytest.mark.parametrize(("name", "stride", "circular", "dtype"), RING_FORWARD_CASES)
+    def test_ring_conv2d_equals_reference_and_oracle(name, stride, circular, dtype, oracle):
+        """Every shape, stride and padding with the whole epilogue on (channels-last inputs) and off
+        (contiguous inputs); float16 against the float64 reference of the same rounded inputs."""
+        generator, seed = fresh_generator()
+        inputs = ring_inputs(RING_SHAPES[name], stride, dtype, generator)
+        for epilogue, channels_last in [((True, True, True), True), ((False, False, False), False)]:
+            check_ring_conv2d(oracle, inputs, stride, epilogue, circular, channels_last, f"seed={seed}")
+
+    @pytest.mark.parametrize("dtype", [torch.float32, torch.float16], ids=["fp32", "fp16"])
+    @pytest.mark.parametrize("stride", [1, 2])
+    def test_ring_conv2d_every_epilogue_equals_reference_and_oracle(stride, dtype, oracle):
+        generator, seed = fresh_generator()
+        inputs = ring_inputs(RING_SHAPES["k3_c20_o33"], stride, dtype, generator)
+        for index, epilogue in enumerate(RING_EPILOGUES):
+            channels_last = index % 3 == 0  # so bias, residual and relu each meet both layouts, on and off
+            check_ring_conv2d(oracle, inputs, stride, epilogue, True, channels_last, f"seed={seed}")
+
+    def test_ops_ring_conv2d_calls_the_kernel(monkeypatch):
+        calls = []
+        launcher = ring_kernels.ring_conv2d_forward
+
+        def spy(*args, **kwargs):
+            calls.append(kwargs.get("poison"))
+            return launcher(*args, **kwargs)
+
+        monkeypatch.setattr(ring_kernels, "ring_conv2d_forward", spy)
+        x, weight = torch.randn(1, 3, 6, 5), torch.randn(4, 3, 3, 3)
+        ops.ring_conv2d(x, weight)
+        ops.ring_conv2d(x.requires_grad_(), weight.requires_grad_(), relu=True)  # backend triton: training too
+        assert calls == [True, True]
+
+    def away_from_the_relu_kink(inputs, stride, circular):
+        """``inputs`` with the residual moved where the pre-ReLU output is within 1e-3 of 0, so that
+        float32 and float64 agree on which outputs the ReLU passes (a flip moves a gradient entry by O(1))."""
+        x, weight, bias, residual = inputs
+        pre = reference.ring_conv2d(x.double(), weight.double(), bias.double(), stride=stride, circular=circular)
+        pre = pre + residual.double()
+        return x, weight, bias, torch.where(pre.abs() < 1e-3, residual + 0.01, residual)
+
+    @pytest.mark.parametrize("circular", [True, False], ids=["circular", "zeros"])
+    @pytest.mark.parametrize("stride", [1, 2])
+    @pytest.mark.parametrize("relu", [False, True], ids=["linear", "relu"])
+    def test_ring_conv2d_kernel_path_gradients_equal_the_reference(relu, stride, circular):
+        generator, seed = fresh_generator()
+        inputs = ring_inputs(RING_SHAPES["k3_c20_o33"], stride, torch.float32, generator)
+        inputs = away_from_the_relu_kink(inputs, stride, circular)
+        grad_out = torch.randn(inputs[3].shape, generator=generator)
+
+        def outputs(function, dtype):
+            leaves = [t.to(dtype).detach().requires_grad_() for t in inputs]
+            x, weight, bias, residual = leaves
+            out = function(x, weight, bias, stride=stride, residual=residual, relu=relu, circular=circular)
+            grads = torch.autograd.grad(out, leaves, grad_out.to(dtype))
+            return out, grads
+
+        out, grads = outputs(ops.ring_conv2d, torch.float32)
+        assert "polarbev_ring_conv2d" in type(out.grad_fn).__name__, "the registered op must own the graph"
+        expected_out, expected_grads = outputs(reference.ring_conv2d, torch.float64)
+        assert relative_error(out, expected_out) <= TOLERANCE[torch.float32], f"out seed={seed}"
+        for name, grad, expected in zip(("x", "weight", "bias", "residual"), grads, expected_grads, strict=True):
+            assert grad.dtype == torch.float32 and grad.shape == expected.shape, name
+            assert relative_error(grad, expected) <= TOLERANCE[torch.float32], f"grad_{name} seed={seed}"
+
+    RING_X, RING_W = (2, 3, 8, 5), (4, 3, 3, 3)
+    RING_CASES = {
+        # name: (x shape, weight shape, bias shape or None, stride, residual shape or None, circular, message),
+        # as in tests/test_op_checks.py, plus the angular axis too short to wrap and the dtypes
+        "x_3d": ((3, 8, 5), RING_W, None, 1, None, True, "x must be (B, C_in, A, R), got (3, 8, 5)"),
+        "weight_channels": (
+            RING_X, (4, 2, 3, 3), None, 1, None, True, "weight must be (C_out, C_in, kh, kw) = (?, 3, ?, ?)"
+        ),
+        "weight_even": (RING_X, (4, 3, 2, 3), None, 1, None, True, "weight must have odd kernel sizes, got 2x3"),
+        "bias": (RING_X, RING_W, (5,), 1, None, True, "bias must be (C_out) = (4), got (5,)"),
+        "stride": (RING_X, RING_W, None, 0, None, True, "stride must be a positive integer, got 0"),
+        "residual": (
+            RING_X, RING_W, None, 2, (2, 4, 8, 5), True, "residual must be (B, C_out, A_out, R_out) = (2, 4, 4, 3)"
+        ),
+        "pad_over_a": (
+            (2, 3, 2, 5), (4, 3, 7, 3), None, 1, None, True,
+            "a 7x3 ring convolution wraps 3 rows and needs an angular axis (x's dim -2) of at least 3, got 2",
+        ),
+    }  # fmt: skip
+
+    @pytest.mark.parametrize("name", list(RING_CASES))
+    def test_ring_conv2d_kernel_path_names_the_wrong_argument(name):
+        x_shape, weight_shape, bias_shape, stride, residual_shape, circular, message = RING_CASES[name]
+        bias = None if bias_shape is None else torch.randn(bias_shape)
+        residual = None if residual_shape is None else torch.randn(residual_shape)
+        x, weight = torch.randn(x_shape), torch.randn(weight_shape)
+        for function in (reference.ring_conv2d, ops.ring_conv2d):
+            with pytest.raises(ValueError, match="^" + re.escape("ring_conv2d: " + message)):
+                function(x, weight, bias, stride=stride, residual=residual, circular=circular)
+
+    @pytest.mark.parametrize("name", ["weight", "bias", "residual"])
+    def test_ring_conv2d_kernel_path_refuses_a_second_dtype(name):
+        """The launcher would cast a float16 weight to x's dtype (and read any bias or residual), while
+        the reference's conv2d refuses it: both must refuse it by name."""
+        generator, _ = fresh_generator()
+        x, weight, bias, residual = ring_inputs(RING_SHAPES["k3_c20_o33"], 1, torch.float32, generator)
+        arguments = {"weight": weight, "bias": bias, "residual": residual}
+        arguments[name] = arguments[name].half()
+        message = f"ring_conv2d: {name} must have x's dtype torch.float32, got torch.float16"
+        for function in (reference.ring_conv2d, ops.ring_conv2d):
+            with pytest.raises(ValueError, match="^" + re.escape(message)):
+                function(x, **arguments)
+
+    def test_ring_conv2d_kernel_zero_pads_an_angular_axis_shorter_than_its_padding(oracle):
+        """Without the wrap a pad larger than A is plain zero padding, which the kernel takes; with it, a ValueError."""
+        generator, seed = fresh_generator()
+        x = torch.randn(2, 3, 2, 5, generator=generator)
+        weight = torch.randn(4, 3, 7, 3, generator=generator)
+        with pytest.raises(ValueError, match=re.escape("of at least 3, got 2")):
+            ops.ring_conv2d(x, weight)
+        for stride in (1, 2):
+            out = ops.ring_conv2d(x, weight, stride=stride, circular=False)
+            expected = reference.ring_conv2d(x.double(), weight.double(), stride=stride, circular=False)
+            from_oracle = oracle.ring_conv2d_forward(x, weight, torch.empty(0), torch.empty(0), stride, False, False)
+            assert not out.isnan().any() and out.shape == expected.shape, f"{stride=}"
+            assert relative_error(out, expected) <= TOLERANCE[torch.float32], f"{stride=} seed={seed}"
+            assert relative_error(out, from_oracle) <= TOLERANCE[torch.float32], f"{stride=} seed={seed}"
+
+    def test_ring_conv2d_opcheck_with_the_kernel():
+        generator, _ = fresh_generator()
+        x, weight, bias, residual = (
+            t.requires_grad_() for t in ring_inputs((1, 5, 6, (3, 3), (7, 5)), 2, torch.float32, generator)
+        )
+        torch.library.opcheck(torch.ops.polarbev.ring_conv2d, (x, weight, bias, 2, residual, True, True))
+        torch.library.opcheck(torch.ops.polarbev.ring_conv2d, (x, weight, None, 1, None, False, False))

@@ -1,5 +1,8 @@
 """Backend selection, the deterministic switch and the torch.library registration (CPU, reference impls)."""
 
+import importlib
+import types
+
 import pytest
 import torch
 
@@ -47,8 +50,10 @@ def test_set_backend_overrides_the_environment_and_restores(monkeypatch):
 def test_cpu_tensors_use_the_reference(monkeypatch, sample_case, name):
     monkeypatch.setenv("POLARBEV_BACKEND", name)
     assert not runtime.use_kernels(sample_case.features)
-    out = ops.polar_sample(*sample_case.args(), image_size=IMAGE)
-    assert out.grad_fn is None or "Custom" not in type(out.grad_fn).__name__
+    features = sample_case.features.detach().requires_grad_()
+    args = (features, *sample_case.args()[1:])
+    out = ops.polar_sample(*args, image_size=IMAGE)
+    assert "polarbev" not in type(out.grad_fn).__name__  # the registered op's node is GeneratedBackwardFor_polarbev_*
     torch.testing.assert_close(out, reference.polar_sample(*sample_case.args(), image_size=IMAGE))
 
 
@@ -131,3 +136,172 @@ def test_ops_under_torch_compile_match_the_reference(sample_case):
     expected = polar_to_cartesian_outputs(reference.polar_to_cartesian, polar, indices, grad_out)
     for key in expected:
         assert relative_error(got[key], expected[key]) < 1e-6, key
+
+
+def ring_inputs(stride: int, seed: int = 7, dtype: torch.dtype = torch.float32) -> tuple[torch.Tensor, ...]:
+    """x (2, 5, 9, 7), weight (6, 5, 3, 3), bias (6,) and the residual of ``stride``, with requires_grad."""
+    generator = torch.Generator().manual_seed(seed)
+    out_size = (8 // stride + 1, 6 // stride + 1)
+    tensors = (
+        torch.randn(2, 5, 9, 7, generator=generator),
+        torch.randn(6, 5, 3, 3, generator=generator) / 4,
+        torch.randn(6, generator=generator),
+        torch.randn(2, 6, *out_size, generator=generator),
+    )
+    return tuple(t.to(dtype).requires_grad_() for t in tensors)
+
+
+RING_EPILOGUES = {
+    # name: (bias, residual, relu)
+    "plain": (False, False, False),
+    "relu": (False, False, True),
+    "bias_relu": (True, False, True),
+    "residual": (False, True, False),
+    "all": (True, True, True),
+}
+
+
+@pytest.mark.parametrize(("stride", "circular"), [(1, True), (2, False)], ids=["s1_circular", "s2_zeros"])
+@pytest.mark.parametrize("epilogue", list(RING_EPILOGUES))
+def test_opcheck_ring_conv2d(epilogue, stride, circular):
+    with_bias, with_residual, relu = RING_EPILOGUES[epilogue]
+    x, weight, bias, residual = ring_inputs(stride)
+    args = (x, weight, bias if with_bias else None, stride, residual if with_residual else None, relu, circular)
+    torch.library.opcheck(torch.ops.polarbev.ring_conv2d, args)
+
+
+def ring_outputs(function, inputs: tuple[torch.Tensor, ...], grad_out: torch.Tensor) -> list[torch.Tensor]:
+    """``function(x, weight, bias, residual)``'s output and its gradients for x, weight, bias, residual."""
+    leaves = [t.detach().requires_grad_() for t in inputs]
+    out = function(*leaves)
+    return [out.detach(), *torch.autograd.grad(out, leaves, grad_out)]
+
+
+@pytest.mark.parametrize("relu", [False, True], ids=["linear", "relu"])
+def test_ring_conv2d_under_torch_compile_matches_the_reference(relu):
+    def ring(x, weight, bias, residual):
+        return torch.ops.polarbev.ring_conv2d(x, weight, bias, 2, residual, relu, True) * 2
+
+    def expected_ring(x, weight, bias, residual):
+        return 2 * reference.ring_conv2d(x, weight, bias, stride=2, residual=residual, relu=relu)
+
+    inputs = ring_inputs(2)
+    grad_out = torch.randn(inputs[3].shape, generator=torch.Generator().manual_seed(3))
+    compiled = torch.compile(ring, backend="aot_eager", fullgraph=True)
+    got = ring_outputs(compiled, inputs, grad_out)
+    expected = ring_outputs(expected_ring, inputs, grad_out)
+    for name, value, reference_value in zip(("out", "x", "weight", "bias", "residual"), got, expected, strict=True):
+        assert value.shape == reference_value.shape, name
+        assert relative_error(value, reference_value) < 1e-6, name
+
+
+class RegisteredRingConv(torch.nn.Module):
+    """A 3x3 stride-2 ring conv with the whole epilogue, through the registered op."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        _, weight, bias, _ = ring_inputs(2)
+        self.weight = torch.nn.Parameter(weight.detach())
+        self.bias = torch.nn.Parameter(bias.detach())
+
+    def forward(self, x: torch.Tensor, residual: torch.Tensor) -> torch.Tensor:
+        return torch.ops.polarbev.ring_conv2d(x, self.weight, self.bias, 2, residual, True, True)
+
+
+def test_torch_export_of_ring_conv2d():
+    module = RegisteredRingConv().eval().requires_grad_(False)
+    x, _, _, residual = (t.detach() for t in ring_inputs(2, seed=11))
+    program = torch.export.export(module, (x, residual))
+    targets = [str(node.target) for node in program.graph.nodes if node.op == "call_function"]
+    assert any("polarbev.ring_conv2d" in target for target in targets), targets
+    out = program.module()(x, residual)
+    expected = reference.ring_conv2d(x, module.weight, module.bias, stride=2, residual=residual, relu=True)
+    assert out.shape == expected.shape == (2, 6, 5, 4)
+    assert relative_error(out, expected) < 1e-6
+    x2, _, _, residual2 = (t.detach() for t in ring_inputs(2, seed=12))  # the program is not tied to its example
+    expected2 = reference.ring_conv2d(x2, module.weight, module.bias, stride=2, residual=residual2, relu=True)
+    assert relative_error(program.module()(x2, residual2), expected2) < 1e-6
+
+
+def from_registered_op(out: torch.Tensor) -> bool:
+    """Whether ``out`` came out of ``torch.ops.polarbev.ring_conv2d`` (its autograd node)."""
+    return "polarbev_ring_conv2d" in type(out.grad_fn).__name__
+
+
+@pytest.fixture
+def ring_kernel_spy(monkeypatch):
+    """The ring conv's kernel launcher replaced by a spy (that runs the reference), and CPU tensors
+    made kernel-eligible as in the interpreter, so that any route to the kernel shows in ``calls``."""
+    calls = []
+
+    def launcher(x, weight, bias, stride, residual, relu, circular, *, poison=False):
+        calls.append(stride)
+        out = reference.ring_conv2d(x, weight, bias, stride=stride, residual=residual, relu=relu, circular=circular)
+        return out.contiguous(memory_format=torch.channels_last)
+
+    module = importlib.import_module("polarbev.ops.ring_conv2d")  # polarbev.ops.ring_conv2d is the function
+    monkeypatch.setattr(module, "_kernels", lambda: types.SimpleNamespace(ring_conv2d_forward=launcher))
+    monkeypatch.setattr(runtime, "TRITON_AVAILABLE", True)
+    monkeypatch.setenv("TRITON_INTERPRET", "1")
+    monkeypatch.delenv("POLARBEV_BACKEND", raising=False)
+    return calls
+
+
+def test_the_spy_sees_the_kernel_under_backend_triton(ring_kernel_spy):
+    """The control of the next two tests: the spy does see a kernel call."""
+    x, weight, bias, residual = ring_inputs(1)
+    with ops.set_backend("triton"):
+        ops.ring_conv2d(x, weight, bias, residual=residual, relu=True)
+    assert ring_kernel_spy == [1]
+
+
+@pytest.mark.parametrize("how", ["environment", "set_backend"])
+def test_backend_reference_keeps_ring_conv2d_on_the_reference(monkeypatch, ring_kernel_spy, how):
+    x, weight, bias, residual = ring_inputs(2)
+    if how == "environment":
+        monkeypatch.setenv("POLARBEV_BACKEND", "reference")
+        out = ops.ring_conv2d(x, weight, bias, stride=2, residual=residual, relu=True)
+    else:
+        monkeypatch.setenv("POLARBEV_BACKEND", "triton")  # set_backend overrides the environment
+        with ops.set_backend("reference"):
+            out = ops.ring_conv2d(x, weight, bias, stride=2, residual=residual, relu=True)
+    assert ring_kernel_spy == []
+    assert out.grad_fn is not None and not from_registered_op(out)  # the reference's graph
+    torch.testing.assert_close(out, reference.ring_conv2d(x, weight, bias, stride=2, residual=residual, relu=True))
+
+
+@pytest.mark.parametrize("grad", [False, True], ids=["inference", "training"])
+def test_backend_auto_runs_the_reference_for_cpu_tensors(ring_kernel_spy, grad):
+    x, weight, bias, residual = ring_inputs(1)
+    assert ops.backend() == "auto"
+    with torch.set_grad_enabled(grad):
+        out = ops.ring_conv2d(x, weight, bias, residual=residual, relu=True, circular=False)
+    assert ring_kernel_spy == []
+    assert (out.grad_fn is not None) == grad
+    if grad:
+        assert not from_registered_op(out)
+    expected = reference.ring_conv2d(x, weight, bias, residual=residual, relu=True, circular=False)
+    torch.testing.assert_close(out, expected)
+
+
+def test_backend_auto_keeps_training_on_the_reference_unless_kernel_in_training(monkeypatch, ring_kernel_spy):
+    """Backend auto where the kernels take the tensors (CUDA, faked here): inference runs the kernel,
+    a wanted gradient the reference, unless ``KERNEL_IN_TRAINING``."""
+    module = importlib.import_module("polarbev.ops.ring_conv2d")
+    monkeypatch.setattr(runtime, "use_kernels", lambda tensor: True)
+    x, weight, bias, residual = ring_inputs(1)
+    with torch.no_grad():
+        ops.ring_conv2d(x, weight, bias, residual=residual, relu=True)
+    assert ring_kernel_spy == [1]
+    monkeypatch.setattr(module, "KERNEL_IN_TRAINING", False)
+    out = ops.ring_conv2d(x, weight, bias, residual=residual, relu=True)
+    assert ring_kernel_spy == [1] and not from_registered_op(out)
+    out = ops.ring_conv2d(x.detach(), weight.detach(), bias.detach(), residual=residual, relu=True)  # residual's
+    assert ring_kernel_spy == [1] and out.grad_fn is not None and not from_registered_op(out)
+    monkeypatch.setattr(module, "KERNEL_IN_TRAINING", True)
+    out = ops.ring_conv2d(x, weight, bias, residual=residual, relu=True)
+    assert ring_kernel_spy == [1, 1] and from_registered_op(out)
+    with ops.set_backend("triton"):  # backend triton runs the kernel in training whatever KERNEL_IN_TRAINING says
+        monkeypatch.setattr(module, "KERNEL_IN_TRAINING", False)
+        ops.ring_conv2d(x, weight, bias, residual=residual, relu=True)
+    assert ring_kernel_spy == [1, 1, 1]

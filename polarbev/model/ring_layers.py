@@ -101,8 +101,11 @@ class RingBasicBlock(nn.Module):
 
 def fuse_epilogues(model: nn.Module) -> int:
     """Fuse the epilogues of every :class:`RingConvBNReLU` and :class:`RingBasicBlock` in ``model``
-    (whose BatchNorms must be folded), in place; returns how many modules changed."""
+    (whose BatchNorms must all be folded: ``ValueError`` and no change otherwise), in place;
+    returns how many modules changed."""
     fusable = [module for module in model.modules() if isinstance(module, RingConvBNReLU | RingBasicBlock)]
+    for module in fusable:  # all checked before any changes, so a refusal leaves the model as it was
+        _expect_folded(module, *((module[1],) if isinstance(module, RingConvBNReLU) else (module.bn1, module.bn2)))
     for module in fusable:
         if isinstance(module, RingConvBNReLU):
             module.fuse_epilogue()
