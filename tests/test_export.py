@@ -84,7 +84,11 @@ def test_torch_export_runs_any_batch_and_keeps_the_fused_ops_as_custom_ops(model
     with set_backend("triton"):
         fused_program = export_program(model)
     monkeypatch.delenv("TRITON_INTERPRET")
-    assert custom_ops_in(fused_program) == {"polarbev::polar_sample", "polarbev::polar_to_cartesian"}
+    assert custom_ops_in(fused_program) == {
+        "polarbev::polar_sample",
+        "polarbev::polar_to_cartesian",
+        "polarbev::ring_conv2d",
+    }
     torch.export.save(fused_program, tmp_path / "tiny.pt2")
     for program in (reference_program, torch.export.load(tmp_path / "tiny.pt2")):
         with torch.no_grad():

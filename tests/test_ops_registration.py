@@ -8,6 +8,7 @@ import torch
 
 from polarbev import ops, reference, runtime
 from polarbev.ops.testing import (
+    fresh_generator,
     polar_sample_case,
     polar_sample_outputs,
     polar_to_cartesian_case,
@@ -305,3 +306,14 @@ def test_backend_auto_keeps_training_on_the_reference_unless_kernel_in_training(
         monkeypatch.setattr(module, "KERNEL_IN_TRAINING", False)
         ops.ring_conv2d(x, weight, bias, residual=residual, relu=True)
     assert ring_kernel_spy == [1, 1, 1]
+
+
+def test_the_ring_conv2d_wrapper_compiles_without_graph_breaks_and_follows_autocast():
+    """``ops.ring_conv2d`` (the model's entry point, with its autocast cast) traces in one graph, so
+    a compiled model is not split at every ring conv; under CPU autocast it computes in bfloat16."""
+    generator, _ = fresh_generator()
+    x, weight = torch.randn(1, 4, 9, 7, generator=generator), torch.randn(5, 4, 3, 3, generator=generator)
+    compiled = torch.compile(lambda x, w: ops.ring_conv2d(x, w, relu=True), fullgraph=True, backend="aot_eager")
+    torch.testing.assert_close(compiled(x, weight), reference.ring_conv2d(x, weight, relu=True))
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert compiled(x, weight).dtype == torch.bfloat16

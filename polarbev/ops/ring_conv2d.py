@@ -25,6 +25,10 @@ the reference's either way, so training gains only what the forward gains; the G
 the BEV side's training step (bench/RESULTS.md, "Fused ring convolution") decides this value."""
 
 
+AUTOCAST_DEVICES = ("cuda", "cpu")
+"""Device types whose ``torch.autocast`` state the op follows."""
+
+
 def _kernels() -> ModuleType:
     """``polarbev.kernels.ring_conv2d``, imported on the first kernel call (so that
     ``TRITON_INTERPRET`` may still be set after polarbev is imported)."""
@@ -42,7 +46,8 @@ def _autocast(*tensors: torch.Tensor | None) -> list[torch.Tensor | None]:
     if not isinstance(first, torch.Tensor):
         return list(tensors)
     device = first.device.type
-    if not torch.amp.is_autocast_available(device) or not torch.is_autocast_enabled(device):
+    # a fixed list rather than torch.amp.is_autocast_available, which torch.compile cannot trace
+    if device not in AUTOCAST_DEVICES or not torch.is_autocast_enabled(device):
         return list(tensors)
     dtype = torch.get_autocast_dtype(device)
     return [t.to(dtype) if isinstance(t, torch.Tensor) and t.is_floating_point() else t for t in tensors]
