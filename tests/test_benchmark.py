@@ -8,6 +8,7 @@ import torch
 
 from polarbev import cli
 from polarbev.benchmark.end_to_end import Case, input_sets, random_model
+from polarbev.benchmark.ring_conv import ring_conv_layers
 from polarbev.benchmark.stages import STAGES, eager_breakdown, eager_stages, engine_stages, stage_inputs
 from polarbev.inference import optimize
 
@@ -58,3 +59,19 @@ def test_bench_on_a_missing_gpu_is_a_one_line_error(capsys, monkeypatch):
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
     assert cli.main(["bench", "--device", "cuda"]) == cli.ERROR_STATUS
     assert "no CUDA device is available" in capsys.readouterr().err
+
+
+def test_ring_conv_layers_list_every_ring_conv_call_of_the_engine():
+    """The ring-conv benchmark's shapes come from one engine forward: for the tiny model with T = 2,
+    2 iteration blocks x 2, the 7x7/2 stem, 3 ResNet layers of 2 blocks x 2 convs and the merged
+    heads' conv make 18 calls, 6 of them (each block's second conv) with the residual fused."""
+    case = Case("tiny", 2, 1)
+    model = random_model(case, torch.device("cpu"))
+    layers = ring_conv_layers(model, *input_sets(case, torch.device("cpu"), count=1)[0])
+    assert sum(layers.values()) == 18
+    assert sum(count for layer, count in layers.items() if layer.residual) == 6
+    assert all(layer.relu for layer in layers)
+    stems = [layer for layer in layers if layer.kernel_size == 7]
+    assert len(stems) == 1 and stems[0].stride == 2 and layers[stems[0]] == 1
+    heads = [layer for layer in layers if layer.out_channels == 3 * model.config.model.feature_channels]
+    assert len(heads) == 1

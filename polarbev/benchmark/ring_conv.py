@@ -11,8 +11,9 @@ Three sections, each timing in the same process:
   Device time of CUDA-graph replays (:func:`polarbev.benchmark.timing.graph_ms`).
 - **bev side**: the BEV encoder-decoder plus heads on the (1, C, 400, 100) polar map, float16 and
   bfloat16 inference: (a) the eval model on the reference ops, (b) that through ``torch.compile``,
-  (c) the engine's rewrite (folded, merged heads) on the reference ring conv and (d) the engine's
-  rewrite on the fused kernel. Device time of graph replays.
+  (c) the engine's rewrite (folded, merged heads) on the reference ring conv, (d) the engine's
+  rewrite on the fused kernel and (e) that through ``torch.compile`` (the kernel stays one opaque
+  op; inductor fuses what lies between). Device time of graph replays.
 - **training**: one bfloat16-autocast training step (forward and backward) of the BEV side at
   batch 8: reference ops, the fused forward (``backend triton``), and the reference through
   ``torch.compile``. Synchronised latency, host work included, as a training loop sees it.
@@ -209,7 +210,7 @@ def under_backend(name: str, function: Callable) -> Callable:
 
 
 def bev_rows(device: torch.device) -> list[dict]:
-    """Section **bev side**: device ms of (a)-(d) per dtype, (d)'s difference from (a)."""
+    """Section **bev side**: device ms of (a)-(e) per dtype, (d)'s difference from (a)."""
     rows = []
     images, lidar2img = input_sets(CASE, device, count=1)[0]
     for name, dtype in DTYPES.items():
@@ -231,6 +232,9 @@ def bev_rows(device: torch.device) -> list[dict]:
                 "reference compiled": graph_ms(under_backend("reference", compiled(bev_side(eager))), (content,)),
                 "engine rewrite, reference ring conv": graph_ms(under_backend("reference", engine_side), (content,)),
                 "engine rewrite, fused kernel": graph_ms(under_backend("auto", engine_side), (content,)),
+                "engine rewrite, fused kernel, compiled": graph_ms(
+                    under_backend("auto", compiled(engine_side)), (content,)
+                ),
             }
         rows.append({"dtype": name, "ms": times, "relative_difference": difference})
         print(f"BEV side {name}  " + "  ".join(f"{k} {v:.4f}" for k, v in times.items()))

@@ -20,9 +20,10 @@ from polarbev.reference.ring_conv2d import check_ring_conv2d_inputs, ring_conv2d
 from polarbev.reference.ring_conv2d import ring_conv2d as reference_ring_conv2d
 
 KERNEL_IN_TRAINING = False
-"""Whether backend ``auto`` runs the kernel when a gradient is wanted (training). The backward is
-the reference's either way, so training gains only what the forward gains; the GPU benchmark of
-the BEV side's training step (bench/RESULTS.md, "Fused ring convolution") decides this value."""
+"""Whether backend ``auto`` runs the kernel when a gradient is wanted (training). Off: in training
+the BatchNorms are not folded, so the kernel has no epilogue to fuse, and the bf16-autocast
+training step of the BEV side at batch 8 took 29.7 ms with the kernel's forward against 22.3 ms
+with cuDNN's (H100, bench/RESULTS.md, "Fused ring convolution")."""
 
 
 AUTOCAST_DEVICES = ("cuda", "cpu")
