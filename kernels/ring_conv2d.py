@@ -29,7 +29,17 @@ C_out = 64 and 128 suits 128/192/256. Few candidates on purpose: every one is co
 kernel size, stride and epilogue the model uses."""
 
 
+_OPTIONAL_INPUTS = triton.heuristics(
+    {
+        "HAS_BIAS": lambda args: args["bias_ptr"] is not None,
+        "HAS_RESIDUAL": lambda args: args["residual_ptr"] is not None,
+    }
+)
+"""``HAS_BIAS`` / ``HAS_RESIDUAL``: whether a bias / residual was given (its pointer is None without)."""
+
+
 @triton.autotune(configs=tuning_configs(_CONFIGS), key=["M", "C_in", "C_out", "KH", "KW", "STRIDE"])
+@_OPTIONAL_INPUTS
 @triton.jit
 def _ring_conv2d_fwd_kernel(
     x_ptr, w_ptr, bias_ptr, residual_ptr, out_ptr,
@@ -109,7 +119,7 @@ def ring_conv2d_forward(
 
     Args:
         x: (B, C_in, A, R) float32/float16/bfloat16, any memory format (channels-last avoids a copy).
-        weight: (C_out, C_in, kh, kw), odd kh and kw, in the dtype of ``x``.
+        weight: (C_out, C_in, kh, kw), odd kh and kw, in the dtype of ``x`` (any strides).
         bias: (C_out,) or None.
         stride: spatial stride on both axes.
         residual: (B, C_out, A_out, R_out) added before the ReLU, or None.
@@ -127,19 +137,16 @@ def ring_conv2d_forward(
     out = new_output((batch, out_angular, out_radial, out_channels), x.dtype, x.device, poison)
     cells = batch * out_angular * out_radial
     if cells > 0 and out_channels > 0:
-        weight = weight.to(x.dtype)
-        bias_arg = bias.contiguous() if bias is not None else out
-        residual_arg = _cells_last(residual) if residual is not None else out
 
         def grid(meta: dict) -> tuple[int, int]:
             return (triton.cdiv(cells, meta["BLOCK_M"]), triton.cdiv(out_channels, meta["BLOCK_N"]))
 
         _ring_conv2d_fwd_kernel[grid](
-            _cells_last(x), weight, bias_arg, residual_arg, out,
+            _cells_last(x), weight, None if bias is None else bias.contiguous(),
+            None if residual is None else _cells_last(residual), out,
             cells, num_angular, num_radial, out_angular, out_radial, in_channels, out_channels,
             *weight.stride(),
-            KH=kernel_h, KW=kernel_w, STRIDE=stride, CIRCULAR=circular,
-            HAS_BIAS=bias is not None, HAS_RESIDUAL=residual is not None, RELU=relu,
+            KH=kernel_h, KW=kernel_w, STRIDE=stride, CIRCULAR=circular, RELU=relu,
             PRECISION=dot_precision(x.dtype),
         )  # fmt: skip
     return out.permute(0, 3, 1, 2)
