@@ -23,6 +23,7 @@ from typing import NoReturn
 COMMANDS: dict[str, tuple[str, str]] = {
     "params": ("polarbev.model.summary", "print the parameter count of a preset, part by part"),
     "synthetic": ("polarbev.data.command", "write a synthetic nuScenes-format dataset"),
+    "data-bench": ("polarbev.data.bench_command", "samples/s of the training data pipeline and where the time goes"),
     "train": ("polarbev.training.train_command", "train on a nuScenes-format dataset (torchrun for several GPUs)"),
     "eval": ("polarbev.training.eval_command", "score a checkpoint: IoU and PQ/SQ/RQ, the paper's table rows"),
     "export": ("polarbev.export_command", "export a model to ONNX (reference path) and torch.export, checked"),

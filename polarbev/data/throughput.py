@@ -1,0 +1,73 @@
+"""How fast the data pipeline delivers training samples, and where a sample's time goes."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import torch
+from torch.utils.data import DataLoader
+
+from polarbev.data.labels import rasterise
+from polarbev.data.loader import make_dataloader
+from polarbev.data.nuscenes_dataset import NuScenesBEV
+from polarbev.data.transforms import load_image
+
+
+def _seconds(function: Callable[..., object], *args: object) -> float:
+    """Wall seconds of ``function(*args)``."""
+    start = time.perf_counter()
+    function(*args)
+    return time.perf_counter() - start
+
+
+def sample_breakdown(dataset: NuScenesBEV, count: int) -> dict[str, float]:
+    """Milliseconds per sample, in this process, over the first ``count`` samples: the whole
+    ``dataset[i]``, its image loading (decode, resize, crop of every camera), the rasterisation of
+    each label set, and the rest (calibration, checks, tensor packing). Each sample is read once
+    untimed first, so the file cache is warm as in a long training run."""
+    count = min(count, len(dataset))
+    if count < 1:
+        raise ValueError("the dataset has no sample to time")
+    totals: dict[str, float] = {"total": 0.0, "images": 0.0, **{f"labels {name}": 0.0 for name in dataset.label_sets}}
+    for index in range(count):
+        entry = dataset.entries[index]
+        dataset[index]
+        totals["total"] += _seconds(dataset.__getitem__, index)
+        totals["images"] += sum(_seconds(load_image, path, dataset.image) for path in entry.image_paths)
+        for name, (grid, mode) in dataset.label_sets.items():
+            totals[f"labels {name}"] += _seconds(rasterise, entry.boxes, grid, mode)
+    per_sample = {key: 1e3 * value / count for key, value in totals.items()}
+    per_sample["other"] = per_sample["total"] - sum(value for key, value in per_sample.items() if key != "total")
+    return per_sample
+
+
+def loader_rate(loader: DataLoader, batches: int) -> dict[str, float]:
+    """Samples per second that ``loader`` delivers over ``batches`` batches, after one untimed batch
+    (workers starting, first files opened)."""
+    iterator = iter(loader)
+    next(iterator)
+    start = time.perf_counter()
+    samples = 0
+    for _ in range(batches):
+        batch = next(iterator)
+        samples += len(batch["sample_token"])
+    elapsed = time.perf_counter() - start
+    return {"samples_per_s": samples / elapsed, "samples": samples, "seconds": elapsed}
+
+
+def pipeline_report(dataset: NuScenesBEV, workers: int, batch_size: int, batches: int, count: int) -> dict:
+    """:func:`sample_breakdown` over ``count`` samples and the shuffled training loader's rate with
+    ``workers`` processes (pinned memory where CUDA is, as the trainer's), per worker too."""
+    if len(dataset) < batch_size * (batches + 1):
+        raise ValueError(
+            f"{len(dataset)} samples are fewer than the {batch_size * (batches + 1)} that {batches} + 1 batches "
+            f"of {batch_size} need; lower --batches or --batch-size"
+        )
+    breakdown = sample_breakdown(dataset, count)
+    pin = torch.cuda.is_available()
+    loader = make_dataloader(dataset, batch_size, shuffle=True, num_workers=workers, drop_last=True, pin_memory=pin)
+    rate = loader_rate(loader, batches)
+    rate["samples_per_s_per_worker"] = rate["samples_per_s"] / max(workers, 1)
+    return {"samples": len(dataset), "workers": workers, "batch_size": batch_size, "ms_per_sample": breakdown,
+            "loader": rate}  # fmt: skip
