@@ -7,6 +7,7 @@ float64, no vertex rounding, hence no half-cell shift). Tensors are indexed [x_i
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -22,6 +23,14 @@ IGNORE = 255
 
 CENTERNESS_SIGMA = 3.0
 """sigma (cells) of the centerness Gaussian exp(-d^2 / sigma^2)."""
+
+CENTERNESS_RADIUS = math.ceil(CENTERNESS_SIGMA * math.sqrt(150 * math.log(2))) + 1
+"""Radius (cells, 32) of the window around an instance's centre outside which its centerness is exactly 0.
+
+float32(exp(-x)) is 0 once exp(-x) <= 2^-150 (half the smallest float32 subnormal, a tie rounding to
+even), i.e. for x >= 150 ln 2 ~ 103.97; a cell more than this radius from the centre along x or y has
+d^2 / sigma^2 > 32^2 / 9 ~ 113.8, well past that bound.
+"""
 
 VISIBILITY_MODES: tuple[VisibilityMode, ...] = ("mask", "keep", "ignore")
 
@@ -66,30 +75,47 @@ class BEVBoxes:
         return cls(footprints, tuple(categories), np.asarray(visibility, np.int64).reshape(-1))
 
 
-def footprint_cells(footprint: np.ndarray, grid: BEVGridConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Indices (x_index, y_index) of the cells whose centre lies inside or on the convex ``footprint``
-    (4, 2) metres."""
-    polygon = np.asarray(footprint, np.float64)
-    area = np.sum(polygon[:, 0] * np.roll(polygon[:, 1], -1) - np.roll(polygon[:, 0], -1) * polygon[:, 1])
-    if area < 0:
-        polygon = polygon[::-1]
+def _boxes_cells(footprints: np.ndarray, grid: BEVGridConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The cells whose centre lies inside or on each convex footprint of ``footprints`` (M, 4, 2) metres.
+
+    Returns (box, x_index, y_index), int64 (K,) each: one entry per (box, cell) pair, in box order and,
+    within a box, x-major over its bounding cells. Every box is tested only on the cells of its
+    bounding rectangle (clipped to the grid), all boxes at once.
+    """
+    polygons = np.asarray(footprints, np.float64).reshape(-1, 4, 2)
+    following = np.roll(polygons, -1, axis=1)
+    area = np.sum(polygons[..., 0] * following[..., 1] - following[..., 0] * polygons[..., 1], axis=1)
+    # Clockwise footprints are reversed, so that the inside lies left of every edge.
+    polygons = np.where((area < 0)[:, None, None], polygons[:, ::-1], polygons)
+    ends = np.roll(polygons, -1, axis=1)
     num_x, num_y = grid.shape
     res = grid.resolution
-    low = np.floor((polygon.min(axis=0) - (grid.x_range[0], grid.y_range[0])) / res - 0.5).astype(int)
-    high = np.ceil((polygon.max(axis=0) - (grid.x_range[0], grid.y_range[0])) / res - 0.5).astype(int)
-    xs = np.arange(max(low[0], 0), min(high[0], num_x - 1) + 1)
-    ys = np.arange(max(low[1], 0), min(high[1], num_y - 1) + 1)
-    if xs.size == 0 or ys.size == 0:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    ix, iy = np.meshgrid(xs, ys, indexing="ij")
+    origin = (grid.x_range[0], grid.y_range[0])
+    low = np.floor((polygons.min(axis=1) - origin) / res - 0.5).astype(np.int64)
+    high = np.ceil((polygons.max(axis=1) - origin) / res - 0.5).astype(np.int64)
+    start = np.maximum(low, 0)
+    sizes = np.maximum(np.minimum(high, (num_x - 1, num_y - 1)) - start + 1, 0)
+    counts = sizes[:, 0] * sizes[:, 1]
+    box = np.repeat(np.arange(len(polygons)), counts)
+    local = np.arange(box.size) - np.repeat(np.cumsum(counts) - counts, counts)
+    ix = start[box, 0] + local // sizes[box, 1]
+    iy = start[box, 1] + local % sizes[box, 1]
     px = grid.x_range[0] + (ix + 0.5) * res
     py = grid.y_range[0] + (iy + 0.5) * res
-    inside = np.ones(ix.shape, bool)
-    scale = max(1.0, float(np.abs(polygon).max()))
-    for start, end in zip(polygon, np.roll(polygon, -1, axis=0), strict=True):
-        cross = (end[0] - start[0]) * (py - start[1]) - (end[1] - start[1]) * (px - start[0])
-        inside &= cross >= -1e-9 * scale
-    return ix[inside].astype(np.int64), iy[inside].astype(np.int64)
+    tolerance = -1e-9 * np.maximum(1.0, np.abs(polygons).max(axis=(1, 2)))[box]
+    inside = np.ones(box.shape, bool)
+    for corner in range(4):
+        start_x, start_y = polygons[box, corner, 0], polygons[box, corner, 1]
+        end_x, end_y = ends[box, corner, 0], ends[box, corner, 1]
+        inside &= (end_x - start_x) * (py - start_y) - (end_y - start_y) * (px - start_x) >= tolerance
+    return box[inside], ix[inside], iy[inside]
+
+
+def footprint_cells(footprint: np.ndarray, grid: BEVGridConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Indices (x_index, y_index), int64 (K,) each, of the cells whose centre lies inside or on the convex
+    ``footprint`` (4, 2) metres."""
+    _, ix, iy = _boxes_cells(np.asarray(footprint)[None], grid)
+    return ix, iy
 
 
 def rasterise(boxes: BEVBoxes, grid: BEVGridConfig, mode: VisibilityMode = "mask") -> dict[str, torch.Tensor]:
@@ -112,38 +138,51 @@ def rasterise(boxes: BEVBoxes, grid: BEVGridConfig, mode: VisibilityMode = "mask
     if mode not in VISIBILITY_MODES:
         raise ValueError(f"unknown visibility mode {mode!r}; choose one of {VISIBILITY_MODES}")
     shape = grid.shape
-    instance = np.zeros(shape, np.int64)
-    visibility = np.full(shape, IGNORE, np.int64)
-    ignored = np.zeros(shape, bool)
-    for index, category in enumerate(boxes.categories):
-        if not is_vehicle(category):
-            continue
-        token = int(boxes.visibility[index])
-        ix, iy = footprint_cells(boxes.footprints[index], grid)
-        if token == 1 and mode != "keep":
-            if mode == "ignore":
-                ignored[ix, iy] = instance[ix, iy] == 0
-                visibility[ix, iy] = np.where(instance[ix, iy] > 0, visibility[ix, iy], 1)
-            continue
-        instance[ix, iy] = index + 1
-        visibility[ix, iy] = token
-        ignored[ix, iy] = False
-    ids = np.unique(instance[instance > 0])
+    tokens = np.asarray(boxes.visibility, np.int64)
+    vehicle = np.array([is_vehicle(category) for category in boxes.categories], bool).reshape(-1)
+    faint = vehicle & (tokens == 1) & (mode != "keep")
+    kept = vehicle & ~faint
+    drawn = np.flatnonzero(kept | (faint & (mode == "ignore")))
+    box, ix, iy = _boxes_cells(boxes.footprints[drawn], grid)
+    box = drawn[box]
+    cell = ix * shape[1] + iy
+    # A cell shows the last kept box over it (later boxes overwrite earlier ones, and a faint box never
+    # overwrites a kept one); a faint box only marks the cells that no kept box covers.
+    last = np.zeros(shape[0] * shape[1], np.int64)
+    is_kept = kept[box]
+    np.maximum.at(last, cell[is_kept], box[is_kept] + 1)
+    faint_cover = np.zeros(last.shape, bool)
+    faint_cover[cell[~is_kept]] = True
+    ignored = (faint_cover & (last == 0)).reshape(shape)
+    visibility = np.where(last > 0, np.concatenate([[IGNORE], tokens])[last], IGNORE).reshape(shape)
+    visibility[ignored] = 1
+    ids = np.unique(last[last > 0])
     renumber = np.zeros(len(boxes.categories) + 1, np.int64)
     renumber[ids] = np.arange(1, len(ids) + 1)
-    instance = renumber[instance]
+    instance = renumber[last].reshape(shape)
     segmentation = (instance > 0).astype(np.int64)
     segmentation[ignored] = IGNORE
     centerness = np.zeros(shape, np.float32)
     offset = np.full((2, *shape), IGNORE, np.float32)
-    grid_x, grid_y = np.meshgrid(np.arange(shape[0]), np.arange(shape[1]), indexing="ij")
-    for instance_id in range(1, len(ids) + 1):
-        cells = instance == instance_id
-        centre_x, centre_y = grid_x[cells].mean(), grid_y[cells].mean()
-        distance2 = (grid_x - centre_x) ** 2 + (grid_y - centre_y) ** 2
-        np.maximum(centerness, np.exp(-distance2 / CENTERNESS_SIGMA**2).astype(np.float32), out=centerness)
-        offset[0][cells] = centre_x - grid_x[cells]
-        offset[1][cells] = centre_y - grid_y[cells]
+    # Mean cell of every instance: sums of integer indices are exact in float64, so sum / count equals
+    # np.mean over the instance's cells bit for bit.
+    cells = instance > 0
+    cell_ids, cell_x, cell_y = instance[cells], *np.nonzero(cells)
+    counts = np.bincount(cell_ids, minlength=len(ids) + 1)[1:]
+    centre_x = np.bincount(cell_ids, cell_x, minlength=len(ids) + 1)[1:] / counts
+    centre_y = np.bincount(cell_ids, cell_y, minlength=len(ids) + 1)[1:] / counts
+    offset[0][cells] = centre_x[cell_ids - 1] - cell_x
+    offset[1][cells] = centre_y[cell_ids - 1] - cell_y
+    low_x = np.clip(np.ceil(centre_x - CENTERNESS_RADIUS), 0, shape[0]).astype(np.int64)
+    high_x = np.clip(np.floor(centre_x + CENTERNESS_RADIUS) + 1, 0, shape[0]).astype(np.int64)
+    low_y = np.clip(np.ceil(centre_y - CENTERNESS_RADIUS), 0, shape[1]).astype(np.int64)
+    high_y = np.clip(np.floor(centre_y + CENTERNESS_RADIUS) + 1, 0, shape[1]).astype(np.int64)
+    for k in range(len(ids)):
+        window = centerness[low_x[k] : high_x[k], low_y[k] : high_y[k]]
+        distance2 = (np.arange(low_x[k], high_x[k])[:, None] - centre_x[k]) ** 2 + (
+            np.arange(low_y[k], high_y[k])[None, :] - centre_y[k]
+        ) ** 2
+        np.maximum(window, np.exp(-distance2 / CENTERNESS_SIGMA**2).astype(np.float32), out=window)
     return {
         "segmentation": torch.from_numpy(segmentation),
         "instance": torch.from_numpy(instance),
