@@ -36,6 +36,7 @@ from torch import nn
 from polarbev.config import PolarBEVConfig
 from polarbev.geometry import ring_rig_lidar2img
 from polarbev.model import PolarBEV
+from polarbev.model.normalization import normalize_images, pixel_statistics
 from polarbev.model.validation import check_inputs
 from polarbev.runtime import set_backend
 
@@ -53,7 +54,8 @@ CONFIG_METADATA_KEY = "polarbev_config"
 class FlatOutputs(nn.Module):
     """``PolarBEV`` with its dict output flattened to ``(segmentation, offset, centerness)``.
 
-    Forward: images (B, N, 3, H, W) ImageNet-normalised, lidar2img (B, N, 4, 4) ->
+    Forward: images (B, N, 3, H, W) ImageNet-normalised (or uint8 pixels, normalised first: see
+    :class:`polarbev.PolarBEV`), lidar2img (B, N, 4, 4) ->
     segmentation (B, 2, X, Y) logits, offset (B, 2, X, Y) cells, centerness (B, 1, X, Y) in [0, 1].
     """
 
@@ -127,7 +129,7 @@ def export_onnx(
     path.parent.mkdir(parents=True, exist_ok=True)
     cpu_model = model if next(model.parameters()).device.type == "cpu" else copy.deepcopy(model).cpu()
     images, lidar2img = example if example is not None else example_inputs(model.config)
-    images, lidar2img = images.cpu().float(), lidar2img.cpu().float()
+    images, lidar2img = cpu_model.normalize(images.cpu(), torch.float32).float(), lidar2img.cpu().float()
     _check_example(cpu_model, images, lidar2img)
     # The exporters restore the wrapper's training flag recursively afterwards: build it in eval mode.
     wrapper = FlatOutputs(cpu_model).eval()
@@ -174,8 +176,9 @@ def _write_config_metadata(path: Path, config: PolarBEVConfig) -> None:
 class OnnxPolarBEV:
     """An onnxruntime session of an exported PolarBEV, with shape checks before every run.
 
-    ``runner(images, lidar2img)`` takes numpy arrays or torch tensors, images (B, N, 3, H, W) and
-    lidar2img (B, N, 4, 4) with the N, H, W fixed at export (any B), and returns a dict of numpy
+    ``runner(images, lidar2img)`` takes numpy arrays or torch tensors, images (B, N, 3, H, W)
+    (ImageNet-normalised float32, or uint8 pixels normalised here with the stored config's mean and
+    std) and lidar2img (B, N, 4, 4) with the N, H, W fixed at export (any B), and returns a dict of numpy
     arrays: segmentation (B, 2, X, Y), offset (B, 2, X, Y), centerness (B, 1, X, Y).
     ``input_shapes`` holds the graph's input shapes (the batch as a name), ``config`` the exported
     model's :class:`PolarBEVConfig` (None for a file without the polarbev metadata).
@@ -218,6 +221,9 @@ class OnnxPolarBEV:
 
     def __call__(self, images: Any, lidar2img: Any) -> dict[str, np.ndarray]:
         arrays = [_as_array(item) for item in (images, lidar2img)]
+        if arrays[0].dtype == np.uint8 and self.config is not None:
+            mean, std = pixel_statistics(self.config.image)
+            arrays[0] = normalize_images(torch.from_numpy(arrays[0]), mean, std, torch.float32).numpy()
         self.check(*arrays)
         outputs = self.session.run(list(OUTPUT_NAMES), dict(zip(INPUT_NAMES, arrays, strict=True)))
         return dict(zip(OUTPUT_NAMES, outputs, strict=True))

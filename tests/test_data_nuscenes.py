@@ -104,11 +104,11 @@ def test_splits_and_spellings(dataroot: Path, nusc: NuScenes, train_set: NuScene
 
 def test_sample_contract(train_set: NuScenesBEV) -> None:
     sample = train_set[1]
-    assert sample["images"].shape == (6, 3, INPUT.height, INPUT.width) and sample["images"].dtype == torch.float32
+    assert sample["images"].shape == (6, 3, INPUT.height, INPUT.width) and sample["images"].dtype == torch.uint8
     assert sample["lidar2img"].shape == (6, 4, 4) and sample["lidar2img"].dtype == torch.float32
     assert sample["intrinsics"].shape == (6, 3, 3) and sample["intrinsics"].dtype == torch.float32
     assert isinstance(sample["sample_token"], str) and sample["sample_token"] == train_set.entries[1].token
-    assert float(sample["images"].min()) > -2.2 and float(sample["images"].max()) < 2.7
+    assert sample["images"].is_contiguous() and int(sample["images"].max()) > int(sample["images"].min())
     assert set(sample["targets"]) == set(LABEL_SETS)
     for name, (grid, _) in LABEL_SETS.items():
         targets = sample["targets"][name]

@@ -154,6 +154,22 @@ def test_engine_takes_float64_calibration_and_checks_its_inputs():
         optimize(model, images, lidar2img, cuda_graph=True)
     with pytest.raises(ValueError, match="floating-point dtype"):
         optimize(model, images, lidar2img, dtype=torch.int32)
+    with pytest.raises(ValueError, match="images must be uint8 RGB pixels"):
+        engine(images.to(torch.int32), lidar2img)
+
+
+def test_engine_takes_uint8_pixels_and_normalises_them_like_the_model():
+    generator, _ = fresh_generator()
+    model = random_model("tiny", generator)
+    lidar2img = example_inputs(model, 2, generator)[1]
+    pixels = torch.randint(0, 256, (2, 6, 3, 64, 128), generator=generator, dtype=torch.uint8)
+    engine = optimize(model, pixels[:1], lidar2img[:1])
+    with torch.no_grad():
+        expected = model(model.normalize(pixels, torch.float32), lidar2img)
+    for images in (pixels, model.normalize(pixels, torch.float32)):
+        outputs = engine(images, lidar2img)
+        for name in ("segmentation", "offset", "centerness"):
+            torch.testing.assert_close(outputs[name], expected[name], rtol=1e-4, atol=1e-4)
 
 
 def test_a_fold_that_changes_the_outputs_is_refused(monkeypatch):
@@ -251,7 +267,7 @@ def test_half_precision_engines_keep_the_geometry_in_float32(dtype):
     images, lidar2img = example_inputs(model, 1, generator)
     engine = optimize(model, images, lidar2img, dtype=dtype)
     buffers = dict(engine.model.named_buffers())
-    assert set(buffers) == {"cells", "cartesian_indices"}
+    assert set(buffers) == {"cells", "cartesian_indices", "pixel_mean", "pixel_std"}
     assert all(buffer.dtype == torch.float32 for buffer in buffers.values())
     assert engine.model.heads.ring_conv.weight.dtype == dtype
     # every weight tracks its version: a folded bias made in inference mode and then cast keeps an

@@ -75,10 +75,26 @@ def test_images_of_another_dtype_than_the_parameters_are_rejected(model, dtype):
         model(images.to(dtype), lidar2img)
 
 
-def test_raw_pixel_images_are_rejected(model):
+def test_integer_images_other_than_uint8_are_rejected(model):
     images, lidar2img = inputs()
-    with raises_one_line(ValueError, "images must be ImageNet-normalised float32", "got torch.uint8"):
-        model(images.to(torch.uint8), lidar2img)
+    with raises_one_line(
+        ValueError, "images must be uint8 RGB pixels", "or ImageNet-normalised float32", "got torch.int32"
+    ):
+        model(images.to(torch.int32), lidar2img)
+    with raises_one_line(ValueError, "images must be uint8 RGB pixels", "floating point", "got torch.int32"):
+        check_inputs(images.to(torch.int32), lidar2img, model.config)
+
+
+def test_uint8_images_are_taken_by_models_of_any_dtype(model):
+    pixels = torch.randint(0, 256, (1, 6, 3, *SHAPE), generator=torch.Generator().manual_seed(0), dtype=torch.uint8)
+    lidar2img = inputs()[1]
+    with torch.no_grad():
+        single = model(pixels, lidar2img)["segmentation"]
+        double = copy.deepcopy(model).double()(pixels, lidar2img.double())["segmentation"]
+        with torch.autocast("cpu", dtype=torch.bfloat16):  # float32 normalisation, then the encoder autocast
+            mixed = model(pixels, lidar2img)["segmentation"]
+    assert double.dtype == torch.float64 and torch.isfinite(mixed.float()).all()
+    torch.testing.assert_close(double.float(), single, rtol=1e-4, atol=1e-4)
 
 
 def test_the_expected_dtype_follows_the_model(model):

@@ -188,3 +188,28 @@ def test_a_cast_of_the_whole_model_keeps_the_geometry_float32():
     with torch.no_grad():
         model(images, ring_rig_lidar2img(6, (64, 128)).unsqueeze(0))
     assert torch.equal(model.cells, cells) and torch.equal(model.cartesian_indices, indices)
+
+
+def previous_pipeline_normalisation(pixels: torch.Tensor, image: cfg.ImageConfig) -> torch.Tensor:
+    """What load_image returned before images stayed uint8: float32 numpy normalisation of RGB pixels."""
+    rgb = pixels.numpy().astype("float32") / 255.0
+    mean = torch.tensor(image.mean).numpy().reshape(3, 1, 1)
+    std = torch.tensor(image.std).numpy().reshape(3, 1, 1)
+    return torch.from_numpy((rgb - mean) / std)
+
+
+def test_uint8_images_give_the_outputs_of_the_float_pipeline(tiny_model):
+    config = tiny_model.config
+    pixels = torch.randint(0, 256, (2, 6, 3, 64, 128), generator=torch.Generator().manual_seed(3), dtype=torch.uint8)
+    normalised = previous_pipeline_normalisation(pixels, config.image)
+    assert torch.equal(tiny_model.normalize(pixels, torch.float32), normalised)
+    lidar2img = ring_rig_lidar2img(6, (64, 128)).expand(2, -1, -1, -1)
+    with torch.no_grad():
+        expected, got = tiny_model(normalised, lidar2img), tiny_model(pixels, lidar2img)
+    for name in ("segmentation", "offset", "centerness", "heights"):
+        torch.testing.assert_close(got[name], expected[name], rtol=1e-5, atol=1e-5)
+    half = PolarBEV(config, weights_from_checkpoint=True).to(torch.bfloat16)
+    with torch.no_grad():
+        half(pixels[:1], lidar2img[:1])  # a cast rounds the pixel statistics; the forward restores them
+    assert half.pixel_mean.dtype == torch.float32
+    assert torch.equal(half.normalize(pixels, torch.bfloat16), normalised.to(torch.bfloat16))

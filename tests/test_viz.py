@@ -36,6 +36,8 @@ def test_denormalize_inverts_the_imagenet_normalisation():
     np.testing.assert_allclose(restored, rgb.permute(0, 2, 3, 1).numpy(), atol=1e-6)
     with pytest.raises(ValueError, match=r"\(\.\.\., 3, H, W\)"):
         denormalize(torch.zeros(4, 8, 16))
+    pixels = torch.randint(0, 256, (2, 3, 8, 16), dtype=torch.uint8)
+    np.testing.assert_array_equal(denormalize(pixels), pixels.permute(0, 2, 3, 1).numpy() / np.float32(255))
 
 
 def test_show_bev_puts_forward_up_and_left_left():

@@ -174,7 +174,7 @@ def format_row(row: dict) -> str:
 
 
 def synthetic_sample(dataroot, version: str, config) -> tuple[torch.Tensor, torch.Tensor]:
-    """The first validation sample of a synthetic dataset: images (1, N, 3, H, W), lidar2img (1, N, 4, 4)."""
+    """The first validation sample of a synthetic dataset: images (1, N, 3, H, W) uint8, lidar2img (1, N, 4, 4)."""
     from polarbev.data import NuScenesBEV, collate
 
     dataset = NuScenesBEV(dataroot, version, "val", image=config.image, label_sets={"bench": (config.bev, "mask")})

@@ -77,14 +77,14 @@ def random_training_batch(
 ) -> Batch:
     """A batch of random inputs and targets on ``device``, in the layout the trainer's step reads.
 
-    ``images`` (B, N, 3, H, W) standard normal; ``lidar2img`` (B, N, 4, 4), the ring rig of
+    ``images`` (B, N, 3, H, W) uint8 uniform in 0..255; ``lidar2img`` (B, N, 4, 4), the ring rig of
     :func:`polarbev.geometry.ring_rig_lidar2img` for every sample; ``targets[LABEL_SET]`` on the
     Cartesian grid (X, Y): ``segmentation`` (B, X, Y) int64 (5 % vehicle cells), ``centerness``
     (B, 1, X, Y) in [0, 1), ``offset`` (B, 2, X, Y) cells, 255 outside vehicle cells.
     """
     cameras, height, width = config.model.num_cameras, config.image.height, config.image.width
     size_x, size_y = config.bev.shape
-    images = torch.randn(batch, cameras, 3, height, width, generator=generator)
+    images = torch.randint(0, 256, (batch, cameras, 3, height, width), generator=generator, dtype=torch.uint8)
     lidar2img = ring_rig_lidar2img(cameras, (height, width)).expand(batch, -1, -1, -1).contiguous()
     segmentation = (torch.rand(batch, size_x, size_y, generator=generator) < 0.05).long()
     centerness = torch.rand(batch, 1, size_x, size_y, generator=generator)

@@ -153,7 +153,8 @@ class NuScenesBEV(Dataset):
             ``None`` means ``{"default": (SETTING2, "mask")}``.
         nusc: an already loaded ``NuScenes`` of this dataroot and version (it is not pickled).
 
-    A sample is a dict: ``images`` float32 (6, 3, H, W) ImageNet-normalised; ``lidar2img`` float32
+    A sample is a dict: ``images`` uint8 (6, 3, H, W) RGB pixels 0..255 (the model normalises them on its
+    device, :class:`polarbev.PolarBEV`); ``lidar2img`` float32
     (6, 4, 4) BEV point -> (u d, v d, d, 1) in input pixels; ``intrinsics`` float32 (6, 3, 3) of the
     input images; ``sample_token`` str; ``targets`` name -> :func:`polarbev.data.labels.rasterise` output.
     Building a sample raises ``ValueError`` naming the sample and the cameras whose ``lidar2img`` cannot

@@ -52,22 +52,90 @@ def adjust_intrinsics(intrinsics: np.ndarray, resize: ResizeCrop) -> np.ndarray:
     return adjusted
 
 
+DECODE_FLAGS: dict[int, int] = {
+    1: cv2.IMREAD_COLOR,
+    2: cv2.IMREAD_REDUCED_COLOR_2,
+    4: cv2.IMREAD_REDUCED_COLOR_4,
+    8: cv2.IMREAD_REDUCED_COLOR_8,
+}
+"""Decode reduction r -> ``cv2.imdecode`` flag: a JPEG decoded at 1/r scale by libjpeg's scaled IDCT
+(other formats would be decoded at full size and then shrunk by OpenCV, so only JPEGs get r > 1)."""
+
+_JPEG_FRAME_MARKERS = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
+"""JPEG start-of-frame markers (SOF0..SOF15 less DHT, JPG and DAC): the segment holding the image size."""
+
+
+def jpeg_size(data: bytes) -> tuple[int, int] | None:
+    """(width, height) pixels from the frame header of the JPEG file ``data``, None when ``data`` is
+    not a JPEG or its frame header is not found (the caller then decodes it at full size)."""
+    if data[:2] != b"\xff\xd8":
+        return None
+    position = 2
+    while position + 9 <= len(data):
+        if data[position] != 0xFF:
+            return None
+        marker = data[position + 1]
+        if marker == 0xFF:  # fill byte before a marker
+            position += 1
+        elif marker in _JPEG_FRAME_MARKERS:
+            height = int.from_bytes(data[position + 5 : position + 7], "big")
+            width = int.from_bytes(data[position + 7 : position + 9], "big")
+            return width, height
+        elif 0xD0 <= marker <= 0xD7 or marker == 0x01:  # markers without a length
+            position += 2
+        else:
+            position += 2 + int.from_bytes(data[position + 2 : position + 4], "big")
+    return None
+
+
+def reduction_for(width: int, height: int, resize: ResizeCrop) -> int:
+    """The largest JPEG decode reduction r of :data:`DECODE_FLAGS` (1: none) for a ``width`` x
+    ``height`` image resized as ``resize``: r divides both sides, so that the 1/r decode is exactly
+    (width / r) x (height / r) with decoded pixel i covering full-size pixels [r i, r (i + 1)), and
+    the decoded image is at least the resized size in both axes."""
+    for factor in (8, 4, 2):
+        if (
+            width % factor == 0
+            and height % factor == 0
+            and width // factor >= resize.resized_width
+            and height // factor >= resize.resized_height
+        ):
+            return factor
+    return 1
+
+
 def load_image(path: str | Path, image: ImageConfig) -> tuple[np.ndarray, ResizeCrop]:
     """Read an image file and make it a network input.
 
-    Returns the ImageNet-normalised image, float32 (3, H, W) RGB, and the resize/crop applied
-    (computed from the file's actual size). ``FileNotFoundError`` names a missing or unreadable file.
+    Returns the image, uint8 (3, H, W) RGB (contiguous; the model normalises it, see
+    :meth:`polarbev.PolarBEV.forward`), and the resize/crop applied (computed from the file's actual
+    size). A JPEG is decoded at 1/2, 1/4 or 1/8 scale where :func:`reduction_for` allows, then
+    resized to the resized size (``INTER_AREA`` when shrinking) and cropped: the same map from
+    full-size pixel coordinates to input pixels as a full-size decode, so :func:`adjust_intrinsics`
+    holds unchanged; the pixels differ from a full-size decode by under one level on average
+    (0.2-0.6 measured, a few levels at the 99th percentile; tests/test_data_transforms.py).
+    ``FileNotFoundError`` names a missing or unreadable file.
     """
-    raw = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    try:
+        data = Path(path).read_bytes()
+    except FileNotFoundError:
+        raise FileNotFoundError(f"camera image {path} does not exist") from None
+    except OSError:
+        data = b""
+    size = jpeg_size(data)
+    factor = reduction_for(*size, resize_crop_for(*size, image)) if size is not None else 1
+    raw = cv2.imdecode(np.frombuffer(data, np.uint8), DECODE_FLAGS[factor]) if data else None
+    if raw is not None and factor > 1 and raw.shape[:2] != (size[1] // factor, size[0] // factor):
+        raw = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)  # e.g. an EXIF rotation: full size
+        factor = 1
     if raw is None:
-        reason = "does not exist" if not Path(path).exists() else "is not a readable image"
-        raise FileNotFoundError(f"camera image {path} {reason}")
-    resize = resize_crop_for(raw.shape[1], raw.shape[0], image)
-    interpolation = cv2.INTER_AREA if resize.scale < 1 else cv2.INTER_LINEAR
-    resized = cv2.resize(raw, (resize.resized_width, resize.resized_height), interpolation=interpolation)
-    rgb = resized[resize.crop_top :, :, ::-1].astype(np.float32) / 255.0
-    normalised = (rgb - np.asarray(image.mean, np.float32)) / np.asarray(image.std, np.float32)
-    return np.ascontiguousarray(normalised.transpose(2, 0, 1)), resize
+        raise FileNotFoundError(f"camera image {path} is not a readable image")
+    resize = resize_crop_for(raw.shape[1] * factor, raw.shape[0] * factor, image)
+    target = (resize.resized_width, resize.resized_height)
+    if (raw.shape[1], raw.shape[0]) != target:
+        interpolation = cv2.INTER_AREA if raw.shape[1] > resize.resized_width else cv2.INTER_LINEAR
+        raw = cv2.resize(raw, target, interpolation=interpolation)
+    return np.ascontiguousarray(raw[resize.crop_top :, :, ::-1].transpose(2, 0, 1)), resize
 
 
 def lidar2img(intrinsics: np.ndarray, cam_from_bev: np.ndarray) -> np.ndarray:

@@ -14,6 +14,7 @@ from polarbev.inference.folding import fold_batchnorms
 from polarbev.inference.graphs import CapturedCall
 from polarbev.inference.heads import MergedHeads, split_heads
 from polarbev.model import PolarBEV
+from polarbev.model.normalization import normalize_images, pixel_statistics
 from polarbev.model.ring_layers import fuse_epilogues
 from polarbev.model.validation import check_inputs
 
@@ -31,8 +32,10 @@ Tensors = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
 class InferenceEngine(nn.Module):
     """A PolarBEV model rewritten for inference; build it with :func:`optimize`.
 
-    Call it like the model: ``engine(images, lidar2img)`` with images (B, N, 3, H, W) of any
-    floating dtype and lidar2img (B, N, 4, 4) float32 or float64, on any device (they are copied
+    Call it like the model: ``engine(images, lidar2img)`` with images (B, N, 3, H, W) either uint8
+    RGB pixels 0..255 (moved to the engine's device and ImageNet-normalised there in float32 with
+    ``config.image``'s mean and std, then cast to the engine's dtype) or ImageNet-normalised of any
+    floating dtype, and lidar2img (B, N, 4, 4) float32 or float64, on any device (they are copied
     into the engine's input buffers, converted). It returns the model's dict: ``segmentation``
     (B, 2, X, Y), ``offset`` (B, 2, X, Y), ``centerness`` (B, 1, X, Y), ``polar`` (the same maps on
     the (A, R) grid) and ``heights`` (B, T, A, R) metres, in the engine's dtype (heights float32).
@@ -65,6 +68,7 @@ class InferenceEngine(nn.Module):
         self.dtype = dtype or weight.dtype
         if not self.dtype.is_floating_point:
             raise ValueError(f"dtype must be a floating-point dtype, got {self.dtype}")
+        self.pixel_mean, self.pixel_std = pixel_statistics(model.config.image, self.device)
         on_cuda = self.device.type == "cuda"
         self.cuda_graph = on_cuda if cuda_graph is None else cuda_graph
         if self.cuda_graph and not on_cuda:
@@ -108,8 +112,12 @@ class InferenceEngine(nn.Module):
     def _convert(
         self, images: torch.Tensor, lidar2img: torch.Tensor, dtype: torch.dtype
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Images in ``dtype`` and float32 calibration, on the engine's device."""
-        return images.to(self.device, dtype), lidar2img.to(self.device, torch.float32)
+        """Images in ``dtype`` (uint8 pixels normalised first, on the engine's device) and float32
+        calibration, on the engine's device."""
+        images = images.to(self.device)
+        if images.dtype == torch.uint8:
+            images = normalize_images(images, self.pixel_mean, self.pixel_std, dtype)
+        return images.to(dtype), lidar2img.to(self.device, torch.float32)
 
     def encode(self, images: torch.Tensor) -> torch.Tensor:
         """(B, N, 3, H, W) images -> (B, N, H/8, W/8, C) channels-last features."""
@@ -157,6 +165,8 @@ class InferenceEngine(nn.Module):
     @torch.inference_mode()
     def forward(self, images: torch.Tensor, lidar2img: torch.Tensor) -> dict[str, object]:
         check_inputs(images, lidar2img, self.config)
+        if images.dtype == torch.uint8:  # normalised on the device before the copy into the graph's input
+            images = self._convert(images, lidar2img, self.dtype)[0]
         if self.cuda_graph:
             cartesian, polar, heights = self._graph_for(images, lidar2img)(images, lidar2img)
             if self.copy_outputs:
@@ -246,7 +256,8 @@ def optimize(
 
     Args:
         model: a :class:`polarbev.PolarBEV` (trained weights: its BatchNorm statistics are folded).
-        example_images: (B, N, 3, H, W) images of the shape the engine will mostly see.
+        example_images: (B, N, 3, H, W) images (uint8 pixels or normalised floats) of the shape the
+            engine will mostly see.
         example_lidar2img: (B, N, 4, 4) matching calibration.
         dtype: the engine's weights and activations (default: the model's). ``torch.bfloat16`` or
             ``torch.float16`` on a GPU are the fast choices; the cell geometry and the projections

@@ -10,6 +10,7 @@ from polarbev.config import BEVGridConfig, PolarBEVConfig
 from polarbev.geometry import cartesian_to_polar_indices, query_cell_centres
 from polarbev.model.bev_encoder import BEVEncoderDecoder, Head, Heads
 from polarbev.model.image_encoder import ImageEncoder
+from polarbev.model.normalization import normalize_images, pixel_statistics
 from polarbev.model.queries import GridQueries
 from polarbev.model.surface import SamplingIteration, SurfaceInit
 from polarbev.model.validation import check_inputs
@@ -21,7 +22,10 @@ class PolarBEV(nn.Module):
     ``PolarBEV()`` is the paper's speed-table model: Cartesian setting 2, 224x480 input, T = 2,
     a 400 x 100 polar grid, about 7.4 M parameters.
 
-    Forward: ``images`` (B, N, 3, H, W) ImageNet-normalised, ``lidar2img`` (B, N, 4, 4) mapping a
+    Forward: ``images`` (B, N, 3, H, W), either uint8 RGB pixels 0..255 (what the dataset gives;
+    normalised here, on their device, as ``(pixel / 255 - config.image.mean) / config.image.std`` in
+    float32 and then cast to the parameters' dtype) or already ImageNet-normalised floats in the
+    parameters' dtype; ``lidar2img`` (B, N, 4, 4) mapping a
     BEV-frame point (metres, x forward, y left, z up) to (u*d, v*d, d, 1) in input pixels.
     Returns a dict:
 
@@ -33,8 +37,8 @@ class PolarBEV(nn.Module):
     - ``polar`` dict of the same three maps on the query grid, (B, *, A, R);
     - ``heights`` (B, T, A, R) metres: the surface each iteration sampled at.
 
-    Inputs are checked first (:func:`polarbev.model.validation.check_inputs`): ``images`` must have
-    the parameters' dtype and both tensors the parameters' device.
+    Inputs are checked first (:func:`polarbev.model.validation.check_inputs`): ``images`` must be
+    uint8 or have the parameters' dtype, and both tensors must be on the parameters' device.
 
     ``weights_from_checkpoint=True`` builds the architecture for weights loaded next (what
     :func:`polarbev.training.load_model` does): ``config.model.pretrained_encoder`` is not read and
@@ -72,6 +76,9 @@ class PolarBEV(nn.Module):
         cells, indices = self._geometry()
         self.register_buffer("cells", cells, persistent=False)
         self.register_buffer("cartesian_indices", indices, persistent=False)
+        mean, std = pixel_statistics(config.image)
+        self.register_buffer("pixel_mean", mean, persistent=False)
+        self.register_buffer("pixel_std", std, persistent=False)
 
     def _geometry(self, device: torch.device | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Float32 cell centres (P, 2) metres and, on the polar grid, the fractional (angle, radius)
@@ -88,10 +95,22 @@ class PolarBEV(nn.Module):
     def keep_geometry_float32(self) -> None:
         """Rebuild the geometry buffers in float32 if a cast of the whole model (``model.half()``,
         ``model.to(torch.bfloat16)``) rounded them: 400 angular bins and 50 m need more than a
-        half-precision mantissa (bfloat16 moves a Cartesian cell's source by up to a bin).
-        ``forward`` calls it; it costs nothing while the buffers are float32."""
+        half-precision mantissa (bfloat16 moves a Cartesian cell's source by up to a bin). The pixel
+        mean and std (3, 1, 1) are rebuilt in float32 too, so that uint8 images are normalised as the
+        float32 data pipeline did. ``forward`` calls it; it costs nothing while the buffers are float32."""
         if self.cells.dtype != torch.float32:
             self.cells, self.cartesian_indices = self._geometry(self.cells.device)
+        if self.pixel_mean.dtype != torch.float32:
+            self.pixel_mean, self.pixel_std = pixel_statistics(self.config.image, self.pixel_mean.device)
+
+    def normalize(self, images: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+        """uint8 RGB images (B, N, 3, H, W) -> ImageNet-normalised (B, N, 3, H, W) in ``dtype``
+        (:func:`polarbev.model.normalization.normalize_images` with ``config.image``'s mean and std);
+        floating images are returned as they are."""
+        if images.dtype != torch.uint8:
+            return images
+        self.keep_geometry_float32()
+        return normalize_images(images, self.pixel_mean, self.pixel_std, dtype)
 
     def to_cartesian(self, grid_map: torch.Tensor) -> torch.Tensor:
         """(B, C, A, R) query-grid map -> (B, C, X, Y) Cartesian map (identity on the rectangular grid)."""
@@ -120,7 +139,8 @@ class PolarBEV(nn.Module):
         return maps
 
     def encode_images(self, images: torch.Tensor) -> torch.Tensor:
-        """(B, N, 3, H, W) -> (B, N, H/8, W/8, C) channels-last features."""
+        """(B, N, 3, H, W) ImageNet-normalised images (see :meth:`normalize`) -> (B, N, H/8, W/8, C)
+        channels-last features."""
         batch, cameras = images.shape[:2]
         features = self.image_encoder(images.flatten(0, 1))
         return features.permute(0, 2, 3, 1).reshape(batch, cameras, *features.shape[-2:], features.shape[1])
@@ -175,7 +195,7 @@ class PolarBEV(nn.Module):
         stem = self.image_encoder.stem[0].weight  # the first layer the images meet
         check_inputs(images, lidar2img, self.config, stem.dtype, stem.device)
         self.keep_geometry_float32()
-        features = self.encode_images(images).contiguous()
+        features = self.encode_images(self.normalize(images, stem.dtype)).contiguous()
         content, heights, auxiliary = self.iterate(features, lidar2img, self.initial_queries(images.shape[0]))
         polar = self.heads(self.bev_encoder(content))
         outputs: dict[str, object] = {name: self.to_cartesian(value) for name, value in polar.items()}

@@ -32,7 +32,8 @@ def check_inputs(
 
     - always (they read only shapes, dtypes and devices, so cost no device sync): the shapes,
       B >= 1 and N >= 1, N = ``config.model.num_cameras`` with learned camera weights, ``images``
-      of ``dtype`` (the parameters' dtype, also under ``torch.autocast``), ``lidar2img`` float32 or
+      uint8 RGB pixels 0..255 or ImageNet-normalised of ``dtype`` (the parameters' dtype, also under
+      ``torch.autocast``; any floating dtype where None), ``lidar2img`` float32 or
       float64 (:data:`CALIBRATION_DTYPES`), both on ``device``;
     - with ``POLARBEV_DEBUG=1`` (:func:`polarbev.runtime.debug_checks`) also calibration that cannot
       project (:func:`polarbev.geometry.projection_faults`: non-finite, a zero depth row, a singular
@@ -76,14 +77,15 @@ def check_inputs(
 
 
 def _check_dtypes(images: torch.Tensor, lidar2img: torch.Tensor, dtype: torch.dtype | None) -> None:
-    """``images`` of ``dtype`` (any floating dtype where None), ``lidar2img`` of :data:`CALIBRATION_DTYPES`."""
-    if not images.is_floating_point():
+    """``images`` uint8 or of ``dtype`` (any floating dtype where None), ``lidar2img`` of
+    :data:`CALIBRATION_DTYPES`."""
+    if images.dtype != torch.uint8 and not images.is_floating_point():
         expected = "floating point" if dtype is None else str(dtype).removeprefix("torch.")
         raise ValueError(
-            f"images must be ImageNet-normalised {expected}, got {images.dtype} (raw pixels?); normalise them as "
-            "polarbev.data.transforms.load_image does"
+            f"images must be uint8 RGB pixels (0..255, as polarbev.data.transforms.load_image gives them) or "
+            f"ImageNet-normalised {expected}, got {images.dtype}; convert pixels with images.to(torch.uint8)"
         )
-    if dtype is not None and images.dtype != dtype:
+    if dtype is not None and images.is_floating_point() and images.dtype != dtype:
         name = str(dtype).removeprefix("torch.")
         raise ValueError(
             f"images must be {name} (the model's parameter dtype), got {images.dtype}; convert with "

@@ -32,7 +32,8 @@ class QualitativeSample:
     """One row of the qualitative figure. Maps are indexed ``[x, y]`` on the figure's BEV grid.
 
     Attributes:
-        images: (N, 3, H, W) ImageNet-normalised network inputs (six cameras in nuScenes order).
+        images: (N, 3, H, W) network inputs, uint8 pixels or ImageNet-normalised (six cameras in
+            nuScenes order).
         target_segmentation: (X, Y) int {0, 1, 255 = ignore}.
         target_instance: (X, Y) int instance ids, 0 = background.
         segmentation: (X, Y) int predicted classes (argmax of the logits).

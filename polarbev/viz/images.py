@@ -28,14 +28,18 @@ def denormalize(
     """Undo the ImageNet normalisation of network inputs.
 
     Args:
-        images: (..., 3, H, W) normalised images (numpy or torch), ``(pixel / 255 - mean) / std``.
+        images: (..., 3, H, W) network inputs (numpy or torch): uint8 RGB pixels 0..255 (the
+            dataset's images, only scaled to [0, 1]) or normalised floats, ``(pixel / 255 - mean) / std``.
 
     Returns:
         (..., H, W, 3) float32 RGB in [0, 1], channels last for ``imshow``.
     """
-    array = to_numpy(images).astype(np.float32)
+    array = to_numpy(images)
     if array.ndim < 3 or array.shape[-3] != 3:
         raise ValueError(f"images must be (..., 3, H, W), got {array.shape}")
+    if array.dtype == np.uint8:
+        return np.moveaxis(array.astype(np.float32) / 255.0, -3, -1)
+    array = array.astype(np.float32)
     shape = (3, 1, 1)
     rgb = array * np.asarray(std, np.float32).reshape(shape) + np.asarray(mean, np.float32).reshape(shape)
     return np.clip(np.moveaxis(rgb, -3, -1), 0.0, 1.0)
@@ -60,8 +64,8 @@ def plot_camera_grid(
 
     Args:
         axes: at least N axes, e.g. ``figure.subplots(2, 3).ravel()``.
-        images: (N, 3, H, W) ImageNet-normalised (``normalized=True``) or (N, H, W, 3) RGB in [0, 1]
-            or uint8.
+        images: (N, 3, H, W) network inputs, uint8 pixels or ImageNet-normalised (``normalized=True``,
+            see :func:`denormalize`), or (N, H, W, 3) RGB in [0, 1] or uint8.
         names: camera names, one per image, shown as titles (``CAM_`` prefix dropped).
         mirror_back: for six cameras, show the back row right-to-left and flipped horizontally, so
             that it reads like a rear-view mirror (as in the paper figures).
