@@ -4,7 +4,8 @@
 # the stage breakdown, agreement, profile, training rate, CPU section), then, with SUITE=1, the
 # pytest-benchmark suite. Everything goes under $OUT.
 # Usage (repository root, CUDA machine):
-#   OUT=/some/dir [BENCH_ARGS="--compile"] [RING=1] [SUITE=1] [GPU_TESTS="tests/x.py -k y"] bash bench/device_bench.sh
+#   OUT=/some/dir [BENCH_ARGS="--compile"] [BENCH=0] [RING=1] [SUITE=1] [GPU_TESTS="tests/x.py tests/y.py::name"] \
+#   bash bench/device_bench.sh        (BENCH=0 skips `polarbev bench`; each part has a *_TIMEOUT in seconds)
 # Wheels of packages the machine lacks (efficientnet-pytorch, nuscenes-devkit, ...) may lie in .whl/.
 set -uo pipefail
 export PYTHONUNBUFFERED=1
@@ -21,9 +22,11 @@ if [ "${RING:-0}" = 1 ]; then
   timeout "${RING_TIMEOUT:-240}" python -m polarbev.benchmark.ring_conv --json "$OUT/ring_conv.json" \
     --markdown "$OUT/ring_conv.md" 2>&1 | tee "$OUT/ring_conv.log" | tail -4
 fi
-# shellcheck disable=SC2086
-timeout "${BENCH_TIMEOUT:-420}" python -m polarbev bench --json "$OUT/bench.json" --markdown "$OUT/bench.md" \
-  ${BENCH_ARGS:-} 2>&1 | tee "$OUT/bench.log" | grep -v "^|"
+if [ "${BENCH:-1}" = 1 ]; then
+  # shellcheck disable=SC2086
+  timeout "${BENCH_TIMEOUT:-420}" python -m polarbev bench --json "$OUT/bench.json" --markdown "$OUT/bench.md" \
+    ${BENCH_ARGS:-} 2>&1 | tee "$OUT/bench.log" | grep -v "^|"
+fi
 if [ "${SUITE:-0}" = 1 ]; then
   timeout "${SUITE_TIMEOUT:-240}" python -m pytest -q bench/ -p no:cacheprovider --benchmark-json "$OUT/pytest_bench.json" \
     --benchmark-columns=median,mean,min,rounds 2>&1 | tee "$OUT/pytest_bench.log" | tail -45
