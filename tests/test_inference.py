@@ -6,6 +6,7 @@ import copy
 
 import pytest
 import torch
+from batchnorm_helpers import randomise_batchnorms
 from torch import nn
 
 from polarbev import PolarBEV, demo, preset
@@ -18,18 +19,6 @@ from polarbev.inference.heads import MergedHeads, split_heads
 from polarbev.model.bev_encoder import Heads
 from polarbev.ops.testing import fresh_generator
 from polarbev.training import load_model
-
-
-def randomise_batchnorms(model: nn.Module, generator: torch.Generator) -> None:
-    """Give every BatchNorm non-trivial statistics and affine parameters, so that folding them matters."""
-    with torch.no_grad():
-        for module in model.modules():
-            if isinstance(module, nn.BatchNorm2d):
-                size = module.num_features
-                module.running_mean.copy_(torch.rand(size, generator=generator) - 0.5)
-                module.running_var.copy_(torch.rand(size, generator=generator) * 1.5 + 0.5)
-                module.weight.copy_(torch.rand(size, generator=generator) + 0.5)
-                module.bias.copy_(torch.rand(size, generator=generator) * 0.4 - 0.2)
 
 
 def random_model(config_name: str, generator: torch.Generator, device: str = "cpu") -> PolarBEV:

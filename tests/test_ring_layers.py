@@ -8,6 +8,7 @@ import re
 
 import pytest
 import torch
+from batchnorm_helpers import randomise_batchnorms
 from torch import nn
 
 from polarbev import PolarBEV, preset, reference
@@ -26,19 +27,6 @@ from polarbev.reference.ring_conv2d import (
 )
 
 TOLERANCE = 1e-5
-
-
-def randomise_batchnorms(model: nn.Module, generator: torch.Generator) -> None:
-    """Give every BatchNorm non-trivial statistics and affine parameters, so that folding them matters
-    (and the zero-initialised second BN of each basic block stops hiding its residual branch)."""
-    with torch.no_grad():
-        for module in model.modules():
-            if isinstance(module, nn.BatchNorm2d):
-                size = module.num_features
-                module.running_mean.copy_(torch.rand(size, generator=generator) - 0.5)
-                module.running_var.copy_(torch.rand(size, generator=generator) * 1.5 + 0.5)
-                module.weight.copy_(torch.rand(size, generator=generator) + 0.5)
-                module.bias.copy_(torch.rand(size, generator=generator) * 0.4 - 0.2)
 
 
 def random_eval_model(build, generator: torch.Generator, seed: int) -> nn.Module:
