@@ -8,9 +8,9 @@ choose another model and device, e.g. ``--preset tiny --device cpu``). After ``-
 synchronisations; a row holds the time per step of that one window.
 
 ``--data-loader`` also times the step fed by the data loader (``--workers`` processes) over a
-synthetic nuScenes-format dataset written once to the cache (``--cache-dir``), large enough that the
-timed steps run within one epoch; each row then adds the loader's rate and the share of the
-GPU-only rate it loses (``data_bound_fraction``).
+synthetic nuScenes-format dataset written once to the cache (``--cache-dir``; cameras of
+``--camera-size``, e.g. 1600x900 as nuScenes'), large enough that the timed steps run within one
+epoch; each row then adds the loader's rate and the share of the GPU-only rate it loses (``data_bound_fraction``).
 
 The script imports ``polarbev.benchmark.training``, so it runs only on checkouts that have that module.
 
@@ -46,6 +46,14 @@ SCENES = 10
 """Scenes of the synthetic dataset (the most it can have)."""
 TRAIN_SCENES = len(split_scene_names(VERSION, "train") & set(scene_names(SCENES)))
 """Those of them in the "train" split (the devkit's mini splits decide)."""
+
+
+def camera_size(text: str) -> tuple[int, int]:
+    """``"1600x900"`` -> (1600, 900)."""
+    width, _, height = text.partition("x")
+    if not (width.isdigit() and height.isdigit()):
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT such as 1600x900, got {text!r}")
+    return int(width), int(height)
 
 
 def gpu_only_row(config: polarbev.PolarBEVConfig, args: argparse.Namespace, precision: str) -> dict[str, Any]:
@@ -87,6 +95,12 @@ def main() -> None:
         help="loader processes (default: %(default)s, from the usable CPUs)",
     )
     parser.add_argument("--cache-dir", help="cache root of the synthetic dataset (default: $POLARBEV_CACHE)")
+    parser.add_argument(
+        "--camera-size",
+        type=camera_size,
+        help="WIDTHxHEIGHT of the synthetic dataset's cameras, e.g. 1600x900 as nuScenes' "
+        "(default: the smallest the input takes without upscaling)",
+    )
     parser.add_argument("--preset", default="default", help="the model (default: %(default)s)")
     parser.add_argument("--device", default="cuda", help="cuda, cuda:1, cpu, ... (default: %(default)s)")
     args = parser.parse_args()
@@ -101,7 +115,8 @@ def main() -> None:
     dataroot = None
     if args.data_loader:
         samples_per_scene = math.ceil(args.batch * (args.warmup + args.steps) / TRAIN_SCENES)
-        dataroot = synthetic_dataset(config, cache_root(args.cache_dir), SCENES, samples_per_scene, available_cpus())
+        root = cache_root(args.cache_dir)
+        dataroot = synthetic_dataset(config, root, SCENES, samples_per_scene, available_cpus(), args.camera_size)
         results.update(workers=args.workers, dataroot=str(dataroot))
     for precision in args.precision:
         row = (

@@ -60,15 +60,23 @@ def camera_size_for(image: ImageConfig) -> tuple[int, int]:
 
 
 def synthetic_dataset(
-    config: PolarBEVConfig, root: str | Path, scenes: int, samples_per_scene: int, workers: int
+    config: PolarBEVConfig,
+    root: str | Path,
+    scenes: int,
+    samples_per_scene: int,
+    workers: int,
+    camera_size: tuple[int, int] | None = None,
 ) -> Path:
     """The dataroot of a synthetic :data:`polarbev.demo.VERSION` dataset for ``config``'s input size,
     written by ``workers`` processes under ``root/synthetic-demo/`` unless a complete copy is there
     (:func:`polarbev.demo.ensure_dataset`); its "train" and "val" splits hold the scenes the
-    devkit's mini splits name (``scenes`` >= 2 gives both)."""
+    devkit's mini splits name (``scenes`` >= 2 gives both). Cameras are ``camera_size`` (width,
+    height) pixels, by default the smallest the input takes without upscaling
+    (:func:`camera_size_for`); nuScenes' own are 1600x900."""
     from polarbev.demo import DatasetSpec, ensure_dataset
 
-    spec = DatasetSpec(scenes=scenes, samples_per_scene=samples_per_scene, camera_size=camera_size_for(config.image))
+    camera_size = camera_size or camera_size_for(config.image)
+    spec = DatasetSpec(scenes=scenes, samples_per_scene=samples_per_scene, camera_size=camera_size)
     return ensure_dataset(Path(root), spec, workers, progress=False)
 
 
