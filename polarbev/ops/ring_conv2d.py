@@ -37,6 +37,7 @@ def _kernels() -> ModuleType:
 
 
 def _wants_gradient(*tensors: torch.Tensor | None) -> bool:
+    """Whether autograd will record a call on ``tensors`` (grad mode on and one of them requires grad)."""
     return torch.is_grad_enabled() and any(tensor is not None and tensor.requires_grad for tensor in tensors)
 
 
@@ -71,7 +72,7 @@ def ring_conv2d(
     ``torch.autocast`` every floating-point argument is cast to the autocast dtype first.
 
     Raises:
-        ValueError: an argument of the wrong shape or device.
+        ValueError: an argument of the wrong shape, dtype or device, or a wrap wider than the angular axis.
     """
     x, weight, bias, residual = _autocast(x, weight, bias, residual)
     use_op = runtime.use_kernels(x)
