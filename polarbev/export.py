@@ -195,6 +195,7 @@ class OnnxPolarBEV:
         self.input_shapes = {name: tuple(inputs[name].shape) for name in INPUT_NAMES}
         stored = self.session.get_modelmeta().custom_metadata_map.get(CONFIG_METADATA_KEY)
         self.config = PolarBEVConfig.from_dict(json.loads(stored)) if stored else None
+        self._pixel_statistics = pixel_statistics(self.config.image) if self.config is not None else None
 
     def expected_shape(self, name: str) -> str:
         """The shape of input ``name`` as text, the dynamic batch shown as ``B``."""
@@ -221,9 +222,8 @@ class OnnxPolarBEV:
 
     def __call__(self, images: Any, lidar2img: Any) -> dict[str, np.ndarray]:
         arrays = [_as_array(item) for item in (images, lidar2img)]
-        if arrays[0].dtype == np.uint8 and self.config is not None:
-            mean, std = pixel_statistics(self.config.image)
-            arrays[0] = normalize_images(torch.from_numpy(arrays[0]), mean, std, torch.float32).numpy()
+        if arrays[0].dtype == np.uint8 and self._pixel_statistics is not None:
+            arrays[0] = normalize_images(torch.from_numpy(arrays[0]), *self._pixel_statistics, torch.float32).numpy()
         self.check(*arrays)
         outputs = self.session.run(list(OUTPUT_NAMES), dict(zip(INPUT_NAMES, arrays, strict=True)))
         return dict(zip(OUTPUT_NAMES, outputs, strict=True))

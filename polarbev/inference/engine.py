@@ -14,7 +14,6 @@ from polarbev.inference.folding import fold_batchnorms
 from polarbev.inference.graphs import CapturedCall
 from polarbev.inference.heads import MergedHeads, split_heads
 from polarbev.model import PolarBEV
-from polarbev.model.normalization import normalize_images, pixel_statistics
 from polarbev.model.ring_layers import fuse_epilogues
 from polarbev.model.validation import check_inputs
 
@@ -68,7 +67,6 @@ class InferenceEngine(nn.Module):
         self.dtype = dtype or weight.dtype
         if not self.dtype.is_floating_point:
             raise ValueError(f"dtype must be a floating-point dtype, got {self.dtype}")
-        self.pixel_mean, self.pixel_std = pixel_statistics(model.config.image, self.device)
         on_cuda = self.device.type == "cuda"
         self.cuda_graph = on_cuda if cuda_graph is None else cuda_graph
         if self.cuda_graph and not on_cuda:
@@ -78,7 +76,8 @@ class InferenceEngine(nn.Module):
         self.config = model.config
         check_inputs(example_images, example_lidar2img, self.config)
         fold_dtype = torch.float64 if weight.dtype == torch.float64 else torch.float32
-        self.model = rewrite(model, *self._convert(example_images, example_lidar2img, fold_dtype))
+        images = model.normalize(example_images.to(self.device), fold_dtype).to(fold_dtype)  # as _convert does
+        self.model = rewrite(model, images, example_lidar2img.to(self.device, torch.float32))
         self._cast(self.dtype, self.channels_last)
         with torch.inference_mode():
             positional, content, height_logit = self.model.initial_queries(1)
@@ -114,9 +113,7 @@ class InferenceEngine(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Images in ``dtype`` (uint8 pixels normalised first, on the engine's device) and float32
         calibration, on the engine's device."""
-        images = images.to(self.device)
-        if images.dtype == torch.uint8:
-            images = normalize_images(images, self.pixel_mean, self.pixel_std, dtype)
+        images = self.model.normalize(images.to(self.device), dtype)  # uint8 pixels only; floats pass through
         return images.to(dtype), lidar2img.to(self.device, torch.float32)
 
     def encode(self, images: torch.Tensor) -> torch.Tensor:
