@@ -46,8 +46,9 @@ fi
 if [ "${ABLATE:-0}" = 1 ]; then
   if [ -n "${ABLATE_FROM:-}" ]; then
     for result in "$ABLATE_FROM"/runs/*/result.json; do
-      [ -e "$result" ] && mkdir -p "$OUT/ablation/runs/$(basename "$(dirname "$result")")" \
-        && cp "$result" "$OUT/ablation/runs/$(basename "$(dirname "$result")")/"
+      [ -e "$result" ] || continue
+      row="$OUT/ablation/runs/$(basename "$(dirname "$result")")"
+      mkdir -p "$row" && cp "$result" "$row/"
     done
   fi
   python -m polarbev synthetic /tmp/ablation_data --scenes 10 --samples-per-scene 12 --workers "$(nproc)" --quiet
