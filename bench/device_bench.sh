@@ -12,56 +12,72 @@
 # Everything goes under $OUT. Usage (repository root, CUDA machine):
 #   OUT=/some/dir [BENCH_ARGS="--compile"] [BENCH=0] [RING=1] ... [GPU_TESTS="tests/x.py tests/y.py::name"] \
 #   bash bench/device_bench.sh        (each part has a *_TIMEOUT in seconds)
+# PACK=1 writes the results under $WORK (default /tmp/polarbev-bench) instead and, after each part, packs its
+# files but the checkpoints into the single file $OUT/results.tar.gz (for a runner that returns few files).
 # Wheels of packages the machine lacks (efficientnet-pytorch, nuscenes-devkit, ...) may lie in .whl/.
 set -uo pipefail
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-bench_out}
-mkdir -p "$OUT"
+if [ "${PACK:-0}" = 1 ]; then RESULTS=${WORK:-/tmp/polarbev-bench}; else RESULTS=$OUT; fi
+mkdir -p "$OUT" "$RESULTS"
+pack() {  # the results so far as $OUT/results.tar.gz (PACK=1 only), replaced whole so a kill leaves the last one
+  [ "${PACK:-0}" = 1 ] || return 0
+  tar -czf "$OUT/results.tar.gz.part" -C "$RESULTS" --exclude='*.pt' --exclude='.*.lock' . &&
+    mv "$OUT/results.tar.gz.part" "$OUT/results.tar.gz"
+}
 source bench/install_wheels.sh
 [ -e polarbev/kernels ] || ln -s ../kernels polarbev/kernels  # pyproject maps kernels/ to polarbev.kernels
 export PYTHONPATH="$(pwd):${PYTHONPATH:-}" POLARBEV_CACHE=${POLARBEV_CACHE:-/tmp/polarbev-cache}
-nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee "$OUT/env.txt"
-python -c "import torch, triton; print('torch', torch.__version__, 'cuda', torch.version.cuda, 'triton', triton.__version__)" | tee -a "$OUT/env.txt"
+nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee "$RESULTS/env.txt"
+python -c "import torch, triton; print('torch', torch.__version__, 'cuda', torch.version.cuda, 'triton', triton.__version__)" | tee -a "$RESULTS/env.txt"
 if [ "${TESTS:-1}" = 1 ]; then
   timeout "${TEST_TIMEOUT:-300}" python -m pytest -q -m gpu ${GPU_TESTS:-tests/test_inference.py tests/test_kernels_gpu.py} \
-    -p no:cacheprovider 2>&1 | tee "$OUT/gpu_tests.log" | tail -6
+    -p no:cacheprovider 2>&1 | tee "$RESULTS/gpu_tests.log" | tail -6
 fi
+pack
 if [ "${RING:-0}" = 1 ]; then
   # shellcheck disable=SC2086
-  timeout "${RING_TIMEOUT:-240}" python -m polarbev.benchmark.ring_conv ${RING_ARGS:-} --json "$OUT/ring_conv.json" \
-    --markdown "$OUT/ring_conv.md" 2>&1 | tee "$OUT/ring_conv.log" | tail -4
+  timeout "${RING_TIMEOUT:-240}" python -m polarbev.benchmark.ring_conv ${RING_ARGS:-} --json "$RESULTS/ring_conv.json" \
+    --markdown "$RESULTS/ring_conv.md" 2>&1 | tee "$RESULTS/ring_conv.log" | tail -4
 fi
+pack
 if [ "${STEP:-0}" = 1 ]; then
   timeout "${STEP_TIMEOUT:-240}" python bench/bench_train_step.py --data-loader --camera-size 1600x900 \
-    --precision bf16 --json "$OUT/train_step.json" 2>&1 | tee "$OUT/train_step.log" | tail -8
+    --precision bf16 --json "$RESULTS/train_step.json" 2>&1 | tee "$RESULTS/train_step.log" | tail -8
 fi
+pack
 if [ "${SPLAT:-0}" = 1 ]; then
-  timeout "${SPLAT_TIMEOUT:-180}" python -m polarbev.benchmark.depth_splat --json "$OUT/depth_splat.json" \
-    --markdown "$OUT/depth_splat.md" 2>&1 | tee "$OUT/depth_splat.log" | tail -12
+  timeout "${SPLAT_TIMEOUT:-180}" python -m polarbev.benchmark.depth_splat --json "$RESULTS/depth_splat.json" \
+    --markdown "$RESULTS/depth_splat.md" 2>&1 | tee "$RESULTS/depth_splat.log" | tail -12
 fi
+pack
 if [ "${TRANSFORMS:-0}" = 1 ]; then
-  timeout "${TRANSFORMS_TIMEOUT:-180}" python -m polarbev.benchmark.view_transforms --json "$OUT/view_transforms.json" \
-    --markdown "$OUT/view_transforms.md" 2>&1 | tee "$OUT/view_transforms.log" | tail -12
+  timeout "${TRANSFORMS_TIMEOUT:-180}" python -m polarbev.benchmark.view_transforms --json "$RESULTS/view_transforms.json" \
+    --markdown "$RESULTS/view_transforms.md" 2>&1 | tee "$RESULTS/view_transforms.log" | tail -12
 fi
+pack
 if [ "${ABLATE:-0}" = 1 ]; then
   if [ -n "${ABLATE_FROM:-}" ]; then
     for result in "$ABLATE_FROM"/runs/*/result.json; do
       [ -e "$result" ] || continue
-      row="$OUT/ablation/runs/$(basename "$(dirname "$result")")"
+      row="$RESULTS/ablation/runs/$(basename "$(dirname "$result")")"
       mkdir -p "$row" && cp "$result" "$row/"
     done
   fi
   python -m polarbev synthetic /tmp/ablation_data --scenes 10 --samples-per-scene 12 --workers "$(nproc)" --quiet
   # shellcheck disable=SC2086
-  timeout "${ABLATE_TIMEOUT:-420}" python -m polarbev ablate all --dataroot /tmp/ablation_data --output "$OUT/ablation" \
-    ${ABLATE_ARGS:-} 2>&1 | tee "$OUT/ablate.log" | tail -30
+  timeout "${ABLATE_TIMEOUT:-420}" python -m polarbev ablate all --dataroot /tmp/ablation_data --output "$RESULTS/ablation" \
+    ${ABLATE_ARGS:-} 2>&1 | tee "$RESULTS/ablate.log" | tail -30
 fi
+pack
 if [ "${BENCH:-1}" = 1 ]; then
   # shellcheck disable=SC2086
-  timeout "${BENCH_TIMEOUT:-420}" python -m polarbev bench --json "$OUT/bench.json" --markdown "$OUT/bench.md" \
-    ${BENCH_ARGS:-} 2>&1 | tee "$OUT/bench.log" | grep -v "^|"
+  timeout "${BENCH_TIMEOUT:-420}" python -m polarbev bench --json "$RESULTS/bench.json" --markdown "$RESULTS/bench.md" \
+    ${BENCH_ARGS:-} 2>&1 | tee "$RESULTS/bench.log" | grep -v "^|"
 fi
+pack
 if [ "${SUITE:-0}" = 1 ]; then
-  timeout "${SUITE_TIMEOUT:-240}" python -m pytest -q bench/ -p no:cacheprovider --benchmark-json "$OUT/pytest_bench.json" \
-    --benchmark-columns=median,mean,min,rounds 2>&1 | tee "$OUT/pytest_bench.log" | tail -45
+  timeout "${SUITE_TIMEOUT:-240}" python -m pytest -q bench/ -p no:cacheprovider --benchmark-json "$RESULTS/pytest_bench.json" \
+    --benchmark-columns=median,mean,min,rounds 2>&1 | tee "$RESULTS/pytest_bench.log" | tail -45
 fi
+pack
