@@ -5,7 +5,8 @@
 #   STEP=1        the bf16 training step GPU-only and fed by the loader from 1600x900 synthetic cameras
 #   SPLAT=1       the depth-splat kernel against its index_add_ reference (python -m polarbev.benchmark.depth_splat)
 #   TRANSFORMS=1  height- vs depth-based and polar vs rectangular FPS (python -m polarbev.benchmark.view_transforms)
-#   ABLATE=1      `polarbev ablate all` on a synthetic dataset (ABLATE_ARGS, e.g. "--minutes 1"); ABLATE_FROM=DIR
+#   ABLATE=1      `polarbev ablate $ABLATE_TABLE` (default all) on a synthetic dataset (ABLATE_ARGS, e.g.
+#                 "--minutes 1"); ABLATE_FROM=DIR
 #                 resumes an earlier call's table: the finished rows of DIR/runs (their result.json) are skipped
 #   BENCH=1       `polarbev bench` (every case, stages, agreement, profile, training rate, CPU section; the default)
 #   SUITE=1       the pytest-benchmark suite
@@ -66,7 +67,7 @@ if [ "${ABLATE:-0}" = 1 ]; then
   fi
   python -m polarbev synthetic /tmp/ablation_data --scenes 10 --samples-per-scene 12 --workers "$(nproc)" --quiet
   # shellcheck disable=SC2086
-  timeout "${ABLATE_TIMEOUT:-420}" python -m polarbev ablate all --dataroot /tmp/ablation_data --output "$RESULTS/ablation" \
+  timeout "${ABLATE_TIMEOUT:-420}" python -m polarbev ablate "${ABLATE_TABLE:-all}" --dataroot /tmp/ablation_data --output "$RESULTS/ablation" \
     ${ABLATE_ARGS:-} 2>&1 | tee "$RESULTS/ablate.log" | tail -30
 fi
 pack
