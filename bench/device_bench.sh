@@ -67,8 +67,8 @@ if [ "${ABLATE:-0}" = 1 ]; then
   fi
   python -m polarbev synthetic /tmp/ablation_data --scenes 10 --samples-per-scene 12 --workers "$(nproc)" --quiet
   # shellcheck disable=SC2086
-  timeout "${ABLATE_TIMEOUT:-420}" python -m polarbev ablate "${ABLATE_TABLE:-all}" --dataroot /tmp/ablation_data --output "$RESULTS/ablation" \
-    ${ABLATE_ARGS:-} 2>&1 | tee "$RESULTS/ablate.log" | tail -30
+  timeout "${ABLATE_TIMEOUT:-420}" python -m polarbev ablate "${ABLATE_TABLE:-all}" --dataroot /tmp/ablation_data \
+    --output "$RESULTS/ablation" ${ABLATE_ARGS:-} 2>&1 | tee "$RESULTS/ablate.log" | tail -30
 fi
 pack
 if [ "${BENCH:-1}" = 1 ]; then
