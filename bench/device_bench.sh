@@ -6,8 +6,8 @@
 #   SPLAT=1       the depth-splat kernel against its index_add_ reference (python -m polarbev.benchmark.depth_splat)
 #   TRANSFORMS=1  height- vs depth-based and polar vs rectangular FPS (python -m polarbev.benchmark.view_transforms)
 #   ABLATE=1      `polarbev ablate $ABLATE_TABLE` (default all) on a synthetic dataset (ABLATE_ARGS, e.g.
-#                 "--minutes 1"); ABLATE_FROM=DIR
-#                 resumes an earlier call's table: the finished rows of DIR/runs (their result.json) are skipped
+#                 "--minutes 1"); ABLATE_FROM=DIR resumes an earlier call's table: the finished rows of
+#                 DIR/runs (their result.json) are skipped
 #   BENCH=1       `polarbev bench` (every case, stages, agreement, profile, training rate, CPU section; the default)
 #   SUITE=1       the pytest-benchmark suite
 # Everything goes under $OUT. Usage (repository root, CUDA machine):
