@@ -126,6 +126,28 @@ def test_a_run_folder_is_found_by_its_configuration(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize(
+    ("name", "text", "message"),
+    [
+        ("result.json", '{"settings": ', "is not valid JSON"),
+        ("result.json", '{"settings": {}}', "it lacks run, folder, training, validation, params, timing"),
+        ("settings.json", "[1, 2]", "it lacks settings, trained_minutes"),
+    ],
+)
+def test_a_damaged_run_record_is_an_error_naming_the_file(
+    name: str, text: str, message: str, dataroot: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    record = tmp_path / "out" / "runs" / "T1" / name
+    record.parent.mkdir(parents=True)
+    record.write_text(text)
+    with pytest.raises(ValueError, match="delete it to run that row again") as raised:
+        RunFolder(record.parent).stored_settings()
+    assert str(record) in str(raised.value) and message in str(raised.value)
+    assert ablate(dataroot, tmp_path / "out", "iterations", "--steps", "1") == cli.ERROR_STATUS
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("polarbev ablate: error: ") and str(record) in err and len(err.splitlines()) == 1
+
+
+@pytest.mark.parametrize(
     ("table", "budget", "message"),
     [
         ("rows", ["--steps", "1"], "unknown table 'rows'; choose one of grid, transform, ring_ped, resolution"),

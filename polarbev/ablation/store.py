@@ -22,6 +22,8 @@ from polarbev.training.loop import CHECKPOINT_NAME
 
 SETTINGS_NAME = "settings.json"
 RESULT_NAME = "result.json"
+SETTINGS_KEYS = ("settings", "trained_minutes")
+RESULT_KEYS = ("run", "folder", "settings", "training", "validation", "params", "timing")
 
 
 @dataclass(frozen=True)
@@ -59,9 +61,26 @@ class AblationSettings:
         return json.loads(json.dumps({"config": config.to_dict(), **asdict(self)}))
 
 
-def read_json(path: Path) -> dict[str, Any] | None:
-    """The JSON object in ``path``, None when there is no such file."""
-    return json.loads(path.read_text()) if path.is_file() else None
+def read_json(path: Path, keys: tuple[str, ...]) -> dict[str, Any] | None:
+    """The JSON object in ``path``, which must have ``keys``; None when there is no such file.
+
+    Raises:
+        ValueError: the file is not such an object (damaged, or not written by ``polarbev ablate``);
+            the message names the file and what it lacks.
+    """
+    if not path.is_file():
+        return None
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as error:
+        raise ValueError(f"{path} is not valid JSON ({error}); delete it to run that row again") from None
+    missing = [key for key in keys if key not in data] if isinstance(data, dict) else list(keys)
+    if missing:
+        raise ValueError(
+            f"{path} is not a run record of polarbev ablate: it lacks {', '.join(missing)} "
+            f"(expected a JSON object with {', '.join(keys)}); delete it to run that row again"
+        )
+    return data
 
 
 def write_json(path: Path, data: dict[str, Any]) -> Path:
@@ -81,16 +100,16 @@ class RunFolder:
 
     def result(self) -> dict[str, Any] | None:
         """The finished run's ``result.json``, None while it is not finished."""
-        return read_json(self.path / RESULT_NAME)
+        return read_json(self.path / RESULT_NAME, RESULT_KEYS)
 
     def stored_settings(self) -> dict[str, Any] | None:
         """The settings the folder's run finished or started under, None for a new folder."""
-        stored = self.result() or read_json(self.path / SETTINGS_NAME)
+        stored = self.result() or read_json(self.path / SETTINGS_NAME, SETTINGS_KEYS)
         return stored["settings"] if stored else None
 
     def trained_minutes(self, settings: dict[str, Any]) -> float:
         """Minutes of training under ``settings`` before the last interruption (0 for a new run)."""
-        started = read_json(self.path / SETTINGS_NAME)
+        started = read_json(self.path / SETTINGS_NAME, SETTINGS_KEYS)
         return started["trained_minutes"] if started and started["settings"] == settings else 0.0
 
     def start(self, settings: dict[str, Any], trained_minutes: float) -> None:
