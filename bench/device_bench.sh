@@ -34,29 +34,29 @@ python -c "import torch, triton; print('torch', torch.__version__, 'cuda', torch
 if [ "${TESTS:-1}" = 1 ]; then
   timeout "${TEST_TIMEOUT:-300}" python -m pytest -q -m gpu ${GPU_TESTS:-tests/test_inference.py tests/test_kernels_gpu.py} \
     -p no:cacheprovider 2>&1 | tee "$RESULTS/gpu_tests.log" | tail -6
+  pack
 fi
-pack
 if [ "${RING:-0}" = 1 ]; then
   # shellcheck disable=SC2086
   timeout "${RING_TIMEOUT:-240}" python -m polarbev.benchmark.ring_conv ${RING_ARGS:-} --json "$RESULTS/ring_conv.json" \
     --markdown "$RESULTS/ring_conv.md" 2>&1 | tee "$RESULTS/ring_conv.log" | tail -4
+  pack
 fi
-pack
 if [ "${STEP:-0}" = 1 ]; then
   timeout "${STEP_TIMEOUT:-240}" python bench/bench_train_step.py --data-loader --camera-size 1600x900 \
     --precision bf16 --json "$RESULTS/train_step.json" 2>&1 | tee "$RESULTS/train_step.log" | tail -8
+  pack
 fi
-pack
 if [ "${SPLAT:-0}" = 1 ]; then
   timeout "${SPLAT_TIMEOUT:-180}" python -m polarbev.benchmark.depth_splat --json "$RESULTS/depth_splat.json" \
     --markdown "$RESULTS/depth_splat.md" 2>&1 | tee "$RESULTS/depth_splat.log" | tail -12
+  pack
 fi
-pack
 if [ "${TRANSFORMS:-0}" = 1 ]; then
   timeout "${TRANSFORMS_TIMEOUT:-180}" python -m polarbev.benchmark.view_transforms --json "$RESULTS/view_transforms.json" \
     --markdown "$RESULTS/view_transforms.md" 2>&1 | tee "$RESULTS/view_transforms.log" | tail -12
+  pack
 fi
-pack
 if [ "${ABLATE:-0}" = 1 ]; then
   if [ -n "${ABLATE_FROM:-}" ]; then
     for result in "$ABLATE_FROM"/runs/*/result.json; do
@@ -69,16 +69,16 @@ if [ "${ABLATE:-0}" = 1 ]; then
   # shellcheck disable=SC2086
   timeout "${ABLATE_TIMEOUT:-420}" python -m polarbev ablate "${ABLATE_TABLE:-all}" --dataroot /tmp/ablation_data \
     --output "$RESULTS/ablation" ${ABLATE_ARGS:-} 2>&1 | tee "$RESULTS/ablate.log" | tail -30
+  pack
 fi
-pack
 if [ "${BENCH:-1}" = 1 ]; then
   # shellcheck disable=SC2086
   timeout "${BENCH_TIMEOUT:-420}" python -m polarbev bench --json "$RESULTS/bench.json" --markdown "$RESULTS/bench.md" \
     ${BENCH_ARGS:-} 2>&1 | tee "$RESULTS/bench.log" | grep -v "^|"
+  pack
 fi
-pack
 if [ "${SUITE:-0}" = 1 ]; then
   timeout "${SUITE_TIMEOUT:-240}" python -m pytest -q bench/ -p no:cacheprovider --benchmark-json "$RESULTS/pytest_bench.json" \
     --benchmark-columns=median,mean,min,rounds 2>&1 | tee "$RESULTS/pytest_bench.log" | tail -45
+  pack
 fi
-pack
