@@ -4,7 +4,8 @@
 #   RING=1        the fused ring-conv benchmark (python -m polarbev.benchmark.ring_conv; RING_ARGS="--quick")
 #   STEP=1        the bf16 training step GPU-only and fed by the loader from 1600x900 synthetic cameras
 #   SPLAT=1       the depth-splat kernel against its index_add_ reference (python -m polarbev.benchmark.depth_splat)
-#   TRANSFORMS=1  height- vs depth-based and polar vs rectangular FPS (python -m polarbev.benchmark.view_transforms)
+#   TRANSFORMS=1  height- vs depth-based and polar vs rectangular FPS (python -m polarbev.benchmark.view_transforms;
+#                 about 25 s per model and variant on an H100, 9 of them)
 #   ABLATE=1      `polarbev ablate $ABLATE_TABLE` (default all) on a synthetic dataset (ABLATE_ARGS, e.g.
 #                 "--minutes 1"); ABLATE_FROM=DIR resumes an earlier call's table: the finished rows of
 #                 DIR/runs (their result.json) are skipped
@@ -53,7 +54,7 @@ if [ "${SPLAT:-0}" = 1 ]; then
   pack
 fi
 if [ "${TRANSFORMS:-0}" = 1 ]; then
-  timeout "${TRANSFORMS_TIMEOUT:-180}" python -m polarbev.benchmark.view_transforms --json "$RESULTS/view_transforms.json" \
+  timeout "${TRANSFORMS_TIMEOUT:-300}" python -m polarbev.benchmark.view_transforms --json "$RESULTS/view_transforms.json" \
     --markdown "$RESULTS/view_transforms.md" 2>&1 | tee "$RESULTS/view_transforms.log" | tail -12
   pack
 fi

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import pytest
 import torch
 
 from polarbev import cli
@@ -97,3 +98,27 @@ def test_view_transform_report_states_the_papers_two_ratios():
         {"environment": {"gpu": "x"}, "models": models, "ratios": view_transforms.ratios(models)}
     )
     assert "| height, polar / depth, polar | engine fp16 | 3.00x |" in text
+
+
+def test_a_view_transform_run_stopped_mid_way_keeps_the_models_it_measured(tmp_path, monkeypatch):
+    measured = []
+
+    def fake_measure_case(case, variants, device):
+        if len(measured) == 2 * len(view_transforms.VARIANTS):  # the third model: the run is killed here
+            raise KeyboardInterrupt
+        measured.append(case.preset)
+        fps = 100.0 + len(measured)
+        return [{"variant": variants[0], "median_ms": 1e3 / fps, "fps": fps}]
+
+    monkeypatch.setattr(view_transforms.torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(view_transforms, "environment", lambda device: {"gpu": "fake"})
+    monkeypatch.setattr(view_transforms, "measure_case", fake_measure_case)
+    json_path, markdown_path = tmp_path / "transforms.json", tmp_path / "transforms.md"
+    with pytest.raises(KeyboardInterrupt):
+        view_transforms.main(["--json", str(json_path), "--markdown", str(markdown_path)])
+
+    report = json.loads(json_path.read_text())
+    assert list(report["models"]) == ["height, polar", "depth, polar"] and report["complete"] is False
+    assert [len(rows) for rows in report["models"].values()] == [len(view_transforms.VARIANTS)] * 2
+    assert {row["other"] for row in report["ratios"]} == {"depth, polar"}
+    assert "Partial run: not yet measured: height, rectangular." in markdown_path.read_text()

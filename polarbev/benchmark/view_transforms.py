@@ -8,7 +8,8 @@ height-based on the polar grid; ``ablation/depth``: depth-based, same backbone, 
 ``ablation/rectangular``: height-based on the Cartesian grid; all at 224x480, batch 1, six cameras)
 runs with the fused kernels as the eager model under bfloat16 autocast and as the inference engine
 (:func:`polarbev.inference.optimize`, CUDA graph) in bfloat16 and float16, timed by
-:func:`polarbev.benchmark.suite.measure_case` (synchronised latency, host work included).
+:func:`polarbev.benchmark.suite.measure_case` (synchronised latency, host work included). The JSON and
+markdown are rewritten after each model, so a run stopped by a time limit keeps what it measured.
 """
 
 from __future__ import annotations
@@ -35,21 +36,19 @@ RATIOS = (("height, polar", "depth, polar"), ("height, polar", "height, rectangu
 """(faster-claimed, other): the paper's two speed comparisons, reported as FPS ratios per variant."""
 
 
-def measure(device: torch.device) -> dict[str, list[dict]]:
-    """Every model's rows (one per variant that ran), by model label; a variant that fails (e.g. an
-    engine that cannot be captured) is reported and left out, so the others still come back."""
-    results: dict[str, list[dict]] = {}
-    for label, case in MODELS.items():
-        results[label] = []
-        for variant in VARIANTS:
-            try:
-                (row,) = measure_case(case, (variant,), device)
-            except Exception as error:  # one failing variant must not lose the run's other figures
-                print(f"{label:<22} {variant:<20} failed: {type(error).__name__}: {error}", flush=True)
-                continue
-            results[label].append(row)
-            print(f"{label:<22} {variant:<20} {row['median_ms']:8.3f} ms  {row['fps']:7.1f} FPS", flush=True)
-    return results
+def measure_model(label: str, case: Case, device: torch.device) -> list[dict]:
+    """One model's rows (one per variant that ran); a variant that fails (e.g. an engine that cannot be
+    captured) is reported and left out, so the other variants still come back."""
+    rows = []
+    for variant in VARIANTS:
+        try:
+            (row,) = measure_case(case, (variant,), device)
+        except Exception as error:  # one failing variant must not lose the run's other figures
+            print(f"{label:<22} {variant:<20} failed: {type(error).__name__}: {error}", flush=True)
+            continue
+        rows.append(row)
+        print(f"{label:<22} {variant:<20} {row['median_ms']:8.3f} ms  {row['fps']:7.1f} FPS", flush=True)
+    return rows
 
 
 def ratios(results: dict[str, list[dict]]) -> list[dict]:
@@ -69,6 +68,9 @@ def markdown(report: dict) -> str:
     """The run as markdown: environment, FPS per model and variant, the paper's ratios."""
     lines = ["# Height- vs depth-based transform, polar vs rectangular grid", "", "| fact | value |", "|---|---|"]
     lines += [f"| {key} | {value} |" for key, value in report["environment"].items()]
+    missing = [label for label in MODELS if label not in report["models"]]
+    if missing:
+        lines += ["", f"Partial run: not yet measured: {', '.join(missing)}."]
     lines += ["", "| model | variant | median ms | FPS |", "|---|---|---|---|"]
     for label, rows in report["models"].items():
         lines += [f"| {label} | {row['variant']} | {row['median_ms']:.3f} | {row['fps']:.1f} |" for row in rows]
@@ -87,9 +89,12 @@ def main(argv: list[str] | None = None) -> int:
     if not torch.cuda.is_available():
         parser.error("the view-transform benchmark needs a CUDA device")
     device = torch.device("cuda")
-    models = measure(device)
-    report = {"environment": environment(device), "models": models, "ratios": ratios(models)}
-    write_results(report, args.json, args.markdown, markdown)
+    report = {"environment": environment(device), "models": {}, "ratios": [], "complete": False}
+    for label, case in MODELS.items():
+        report["models"][label] = measure_model(label, case, device)
+        report["ratios"] = ratios(report["models"])
+        report["complete"] = len(report["models"]) == len(MODELS)
+        write_results(report, args.json, args.markdown, markdown)  # after every model: a killed run keeps its figures
     print(markdown(report))
     return 0
 
