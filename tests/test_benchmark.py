@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 
 import pytest
 import torch
@@ -122,3 +125,17 @@ def test_a_view_transform_run_stopped_mid_way_keeps_the_models_it_measured(tmp_p
     assert [len(rows) for rows in report["models"].values()] == [len(view_transforms.VARIANTS)] * 2
     assert {row["other"] for row in report["ratios"]} == {"depth, polar"}
     assert "Partial run: not yet measured: height, rectangular." in markdown_path.read_text()
+
+
+def test_a_result_records_the_command_as_the_user_typed_it(tmp_path):
+    (tmp_path / "print_command.py").write_text(
+        "from polarbev.benchmark.environment import command_line\nprint(command_line())\n"
+    )
+    environment = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), *sys.path])}
+
+    def run(*argv: str) -> str:
+        result = subprocess.run([sys.executable, *argv], capture_output=True, text=True, env=environment, check=True)
+        return result.stdout.strip()
+
+    assert run("-m", "print_command", "--json", "out.json") == "python -m print_command --json out.json"
+    assert run(str(tmp_path / "print_command.py"), "--fast") == "polarbev --fast"  # a console script: no module spec

@@ -25,6 +25,15 @@ def _command_output(command: list[str], cwd: Path | None = None) -> str | None:
     return result.stdout.strip() or None
 
 
+def command_line() -> str:
+    """How this process was started, as a user would retype it: ``python -m MODULE ARGS`` for a module
+    run with ``-m`` (``polarbev ARGS`` for the package's own ``__main__``), else ``polarbev ARGS``."""
+    spec = getattr(sys.modules.get("__main__"), "__spec__", None)
+    module = spec.name.removesuffix(".__main__") if spec is not None else "polarbev"
+    program = "polarbev" if module == "polarbev" else f"python -m {module}"
+    return " ".join([program, *sys.argv[1:]])
+
+
 def environment(device: torch.device) -> dict[str, object]:
     """The facts a benchmark result needs beside it (JSON-ready)."""
     try:
@@ -36,7 +45,7 @@ def environment(device: torch.device) -> dict[str, object]:
     source = Path(polarbev.__file__).resolve().parent
     facts: dict[str, object] = {
         "date_utc": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M"),
-        "command": " ".join(["polarbev", *sys.argv[1:]]),
+        "command": command_line(),
         "polarbev": polarbev.__version__,
         "commit": _command_output(["git", "rev-parse", "--short", "HEAD"], cwd=source),
         "torch": torch.__version__,
