@@ -11,6 +11,8 @@
 #                 DIR/runs (their result.json) are skipped
 #   BENCH=1       `polarbev bench` (every case, stages, agreement, profile, training rate, CPU section; the default)
 #   SUITE=1       the pytest-benchmark suite
+# GPU_TEST_ARGS adds pytest options, e.g. "-n 8" with pytest-xdist's wheel in .whl/ (Triton's first compile of the
+# kernels' specialisations then runs in 8 processes; they share its disk cache).
 # Everything goes under $OUT. Usage (repository root, CUDA machine):
 #   OUT=/some/dir [BENCH_ARGS="--compile"] [BENCH=0] [RING=1] ... [GPU_TESTS="tests/x.py tests/y.py::name"] \
 #   bash bench/device_bench.sh        (each part has a *_TIMEOUT in seconds)
@@ -33,8 +35,9 @@ export PYTHONPATH="$(pwd):${PYTHONPATH:-}" POLARBEV_CACHE=${POLARBEV_CACHE:-/tmp
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee "$RESULTS/env.txt"
 python -c "import torch, triton; print('torch', torch.__version__, 'cuda', torch.version.cuda, 'triton', triton.__version__)" | tee -a "$RESULTS/env.txt"
 if [ "${TESTS:-1}" = 1 ]; then
+  # shellcheck disable=SC2086
   timeout "${TEST_TIMEOUT:-300}" python -m pytest -q -m gpu ${GPU_TESTS:-tests/test_inference.py tests/test_kernels_gpu.py} \
-    -p no:cacheprovider 2>&1 | tee "$RESULTS/gpu_tests.log" | tail -6
+    -p no:cacheprovider ${GPU_TEST_ARGS:-} 2>&1 | tee "$RESULTS/gpu_tests.log" | tail -6
   pack
 fi
 if [ "${RING:-0}" = 1 ]; then
