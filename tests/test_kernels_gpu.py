@@ -12,6 +12,7 @@ import torch
 
 from polarbev import ops, reference
 from polarbev.ops.testing import (
+    away_from_the_relu_kink,
     bad_polar_sample_calls,
     bad_polar_to_cartesian_calls,
     check_deterministic_polar_sample,
@@ -123,7 +124,9 @@ def ring_conv_layers():
     return list(ring_conv.ring_conv_layers(model, images, lidar2img))
 
 
-RING_TOLERANCE = {"fp32": 1e-5, "tf32": 5e-4, "fp16": 1e-2, "bf16": 1e-2}
+RING_TOLERANCE = {"fp32": 1e-5, "tf32": 1e-3, "fp16": 1e-2, "bf16": 1e-2}
+"""Relative error bounds against float64. tf32 keeps fp16's 10 mantissa bits, and both measure 5-6e-4
+at the model's layers (H200, bench/RESULTS.md, "Fused ring convolution"), so tf32 gets 1e-3."""
 RING_DTYPES = {"fp32": torch.float32, "tf32": torch.float32, "fp16": torch.float16, "bf16": torch.bfloat16}
 
 
@@ -164,23 +167,29 @@ def test_ring_conv2d_matches_float64_reference_at_every_layer_shape(ring_conv_la
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=str)
 def test_ring_conv2d_gradients_match_the_reference_on_the_gpu(dtype):
-    """The kernel's forward and the shared backward against the float64 reference, stride 1 and 2,
-    residual and ReLU in the epilogue, at a layer-2-like shape."""
+    """The kernel's forward and the shared backward against the float64 reference of the same rounded
+    inputs, stride 1 and 2, residual and ReLU in the epilogue, at a layer-2-like shape. The residual
+    keeps every pre-ReLU output at least 5e-2 from 0, beyond bf16's rounding of outputs of a few
+    units, so both sides make the same ReLU decisions: a flipped one moves a gradient entry by O(1)
+    (without the margin, 3.4e-2 relative error in bf16 and 1.5e-2 in fp32 on an H200)."""
     generator, seed = fresh_generator()
     for stride, circular in ((1, True), (2, True), (1, False)):
         shapes = {"x": (2, 64, 200, 50), "weight": (128, 64, 3, 3), "bias": (128,)}
         tensors = {name: torch.randn(shape, generator=generator) for name, shape in shapes.items()}
         tensors["weight"] /= 24.0
         tensors["residual"] = torch.randn(2, 128, (200 - 1) // stride + 1, (50 - 1) // stride + 1, generator=generator)
-        grad_out = torch.randn_like(tensors["residual"])
+        tensors = {name: value.to("cuda", dtype) for name, value in tensors.items()}
+        tensors["residual"] = away_from_the_relu_kink(*tensors.values(), stride, circular, margin=5e-2)
+        grad_out = torch.randn(tensors["residual"].shape, generator=generator).to("cuda", dtype)
         results = {}
         for name, cast in (("kernel", dtype), ("reference", torch.float64)):
-            leaves = {key: value.to("cuda", cast).requires_grad_() for key, value in tensors.items()}
+            leaves = {key: value.to(cast).requires_grad_() for key, value in tensors.items()}
             function = ops.ring_conv2d if name == "kernel" else reference.ring_conv2d
             out = function(leaves["x"], leaves["weight"], leaves["bias"], stride, leaves["residual"], True, circular)
-            grads = torch.autograd.grad(out, list(leaves.values()), grad_out.to("cuda", cast))
+            grads = torch.autograd.grad(out, list(leaves.values()), grad_out.to(cast))
             results[name] = dict(zip(leaves, grads, strict=True))
-        tolerance = 1e-2 if dtype == torch.bfloat16 else 5e-4  # tf32 in cuDNN's gradient convolutions
+        # fp32 runs as tf32 (cuDNN's default, which the kernel follows) in the forward and the gradient convolutions
+        tolerance = RING_TOLERANCE["bf16" if dtype == torch.bfloat16 else "tf32"]
         for key, grad in results["kernel"].items():
             error = relative_error(grad, results["reference"][key])
             assert error <= tolerance, f"grad {key} stride={stride} circular={circular} {error=:.2e} seed={seed}"

@@ -41,6 +41,7 @@ else:
     from polarbev import ops, reference
     from polarbev.ops.oracle import load_oracle
     from polarbev.ops.testing import (
+        away_from_the_relu_kink,
         bad_polar_sample_calls,
         bad_polar_to_cartesian_calls,
         check_deterministic_polar_sample,
@@ -318,21 +319,13 @@ else:
         ops.ring_conv2d(x.requires_grad_(), weight.requires_grad_(), relu=True)  # backend triton: training too
         assert calls == [True, True]
 
-    def away_from_the_relu_kink(inputs, stride, circular):
-        """``inputs`` with the residual moved where the pre-ReLU output is within 1e-3 of 0, so that
-        float32 and float64 agree on which outputs the ReLU passes (a flip moves a gradient entry by O(1))."""
-        x, weight, bias, residual = inputs
-        pre = reference.ring_conv2d(x.double(), weight.double(), bias.double(), stride=stride, circular=circular)
-        pre = pre + residual.double()
-        return x, weight, bias, torch.where(pre.abs() < 1e-3, residual + 0.01, residual)
-
     @pytest.mark.parametrize("circular", [True, False], ids=["circular", "zeros"])
     @pytest.mark.parametrize("stride", [1, 2])
     @pytest.mark.parametrize("relu", [False, True], ids=["linear", "relu"])
     def test_ring_conv2d_kernel_path_gradients_equal_the_reference(relu, stride, circular):
         generator, seed = fresh_generator()
         inputs = ring_inputs(RING_SHAPES["k3_c20_o33"], stride, torch.float32, generator)
-        inputs = away_from_the_relu_kink(inputs, stride, circular)
+        inputs = (*inputs[:3], away_from_the_relu_kink(*inputs, stride, circular))
         grad_out = torch.randn(inputs[3].shape, generator=generator)
 
         def outputs(function, dtype):

@@ -10,6 +10,9 @@ coordinates): there a float32 kernel and a float64 reference may rightly disagre
 ``depth_splat_case`` draws frustum point cells with empty cells, cells of one point, one hot cell of
 several kernel chunks and dropped points (-1), or, with ``rig=True``, the cells of a camera ring's
 frustum on the polar grid.
+
+``away_from_the_relu_kink`` keeps a ring convolution's ReLU decisions out of rounding's reach, so
+that gradients through its ReLU can be compared across precisions.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ from polarbev import runtime
 from polarbev.geometry import ring_rig_lidar2img
 from polarbev.reference.depth_splat import SplatIntervals, splat_intervals
 from polarbev.reference.polar_sample import MIN_DEPTH, project_points
+from polarbev.reference.ring_conv2d import ring_conv2d as ring_conv2d_reference
 
 
 def fresh_generator() -> tuple[torch.Generator, int]:
@@ -321,6 +325,28 @@ def depth_splat_case(
         intervals=splat_intervals(point_cells, num_angular * num_radial),
         grid_shape=(num_angular, num_radial),
     )
+
+
+def away_from_the_relu_kink(
+    x: torch.Tensor,
+    weight: torch.Tensor,
+    bias: torch.Tensor,
+    residual: torch.Tensor,
+    stride: int,
+    circular: bool,
+    margin: float = 1e-3,
+) -> torch.Tensor:
+    """``residual`` (B, C_out, A_out, R_out) moved by ``2 * margin`` where the pre-ReLU output of the
+    ring convolution of these inputs, in float64, lies within ``margin`` of 0.
+
+    A kernel and a float64 reference that disagree on the sign of an output send its gradient entry
+    down one path and not the other, an O(1) difference. Away from the kink they agree on every
+    ReLU decision. Pass the inputs already rounded to the kernel's dtype, so that the float64 check
+    sees what the kernel sees; ``margin`` must exceed the kernel's accumulation error.
+    """
+    pre = ring_conv2d_reference(x.double(), weight.double(), bias.double(), stride=stride, circular=circular)
+    near_zero = (pre + residual.double()).abs() < margin
+    return torch.where(near_zero, residual + 2 * margin, residual)
 
 
 def relative_error(out: torch.Tensor, ref: torch.Tensor) -> float:
