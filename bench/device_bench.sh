@@ -8,7 +8,7 @@
 #                 about 25 s per model and variant on an H100, 9 of them)
 #   ABLATE=1      `polarbev ablate $ABLATE_TABLE` (default all) on a synthetic dataset (ABLATE_ARGS, e.g.
 #                 "--minutes 1"); ABLATE_FROM=DIR resumes an earlier call's table: the finished rows of
-#                 DIR/runs (their result.json) are skipped
+#                 DIR/runs (their result.json and settings.json) are skipped
 #   BENCH=1       `polarbev bench` (every case, stages, agreement, profile, training rate, CPU section; the default)
 #   SUITE=1       the pytest-benchmark suite
 # GPU_TEST_ARGS adds pytest options, e.g. "-n 8" with pytest-xdist's wheel in .whl/ (Triton's first compile of the
@@ -66,7 +66,7 @@ if [ "${ABLATE:-0}" = 1 ]; then
     for result in "$ABLATE_FROM"/runs/*/result.json; do
       [ -e "$result" ] || continue
       row="$RESULTS/ablation/runs/$(basename "$(dirname "$result")")"
-      mkdir -p "$row" && cp "$result" "$row/"
+      mkdir -p "$row" && cp "$result" "$(dirname "$result")/settings.json" "$row/"
     done
   fi
   python -m polarbev synthetic /tmp/ablation_data --scenes 10 --samples-per-scene 12 --workers "$(nproc)" --quiet

@@ -174,8 +174,11 @@ CONTEXT = {
 }
 
 
-def fake_result(run: str, iou: float, params: int, fps: float, engine_error: str | None = None) -> dict:
-    """The part of a run's ``result.json`` that the report reads."""
+def fake_result(
+    run: str, iou: float, params: int, fps: float, engine_error: str | None = None, environment: dict | None = None
+) -> dict:
+    """The part of a run's ``result.json`` that the report reads (``environment`` defaults to the
+    report's own, with another date)."""
     variant = "eager bf16 kernels" if engine_error else "engine bf16"
     return {
         "folder": f"runs/{run}",
@@ -190,6 +193,7 @@ def fake_result(run: str, iou: float, params: int, fps: float, engine_error: str
             "engine_error": engine_error,
         },
         "training": {"step": 2, "stopped": "finished", "minutes": 1.0},
+        "environment": environment or {"date_utc": "2026-01-01 00:00", **CONTEXT["environment"]},
     }
 
 
@@ -212,7 +216,19 @@ def test_the_report_has_the_papers_layout() -> None:
     assert "FPS of `T1`, `T6`: batch 1, random inputs, 6 cameras, engine bf16 on cuda:0 (H100), CUDA graph." in text
     assert "eager bf16 kernels on cuda:0 (H100) (the inference engine could not be built: RuntimeError" in text
     assert record["rows"][0]["params_m"] == pytest.approx(7.312345) and record["rows"][0]["paper"]["fps"] == 27
+    assert "environment" not in text  # every row ran where the header says
     json.dumps(record)  # JSON-ready
+
+    resumed = {
+        "T1": fake_result("T1", 0.41, 7_312_345, 26.5),
+        "T3": {**fake_result("T3", 0.42, 7_500_000, 22.0), "environment": None},
+        "T6": fake_result("T6", 0.43, 7_800_000, 17.3, environment={"device": "cuda:0", "torch": "2.11"}),
+    }
+    notes = table_markdown(table_record(TABLES["iterations"], runs, resumed, CONTEXT))
+    assert [line for line in notes.splitlines() if "environment" in line] == [  # none for T1, the header's
+        "- `T3`: environment not recorded (a result.json from before rows recorded it).",
+        "- `T6`: trained and timed in another environment than the header's: device cuda:0, torch 2.11.",
+    ]
 
     transform = table_markdown(
         table_record(TABLES["transform"], plan_runs(["polar", "depth"], ablation_base()), {}, CONTEXT)
@@ -221,7 +237,8 @@ def test_the_report_has_the_papers_layout() -> None:
     assert "| depth-based (Lift-Splat) (`depth`) | — | — | — | — | IoU 39.81, 8 FPS |" in transform
     header = header_markdown(CONTEXT)
     assert "`polarbev ablate iterations --steps 2`" in header and "version v1.0-mini" in header
-    assert "Budget of every row: 2 steps" in header and "its own training run" in header and "device cuda:0" in header
+    assert "Budget of every row: 2 steps" in header and "its own training run" in header
+    assert "Environment of this command (each row's, unless its table's notes name another): device cuda:0" in header
 
 
 # -- end to end ------------------------------------------------------------------------------
@@ -239,8 +256,9 @@ def test_ablate_writes_the_table_then_skips_finished_rows_and_refuses_a_changed_
     for row in record["rows"]:
         assert all(math.isfinite(row[key]) for key in ("iou", "pq", "params_m", "fps")), row
         assert row["label_set"] == "model/mask" and row["timing"]["variant"] == "engine fp32"
-        assert row["training"]["step"] == 2
+        assert row["training"]["step"] == 2 and row["environment"]["device"] == "cpu"
     markdown = (output / "grid.md").read_text()
+    assert "another environment" not in markdown and "not recorded" not in markdown
     assert "| polar 64x24 (`polar`) |" in markdown and "--base tiny --steps 2" in markdown
     results = [output / "runs" / name / "result.json" for name in ("polar", "rectangular")]
     stored = json.loads(results[0].read_text())["settings"]

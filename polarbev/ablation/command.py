@@ -171,12 +171,12 @@ def settings_from_args(args: argparse.Namespace, device: torch.device) -> Ablati
 
 def run(args: argparse.Namespace) -> int:
     """Complete the table's runs and write its reports; 0, or 130 when Ctrl-C stopped a run (resumable)."""
+    from polarbev.ablation.measure import run_environment
     from polarbev.ablation.plan import plan_runs
     from polarbev.ablation.report import table_markdown, table_record, write_reports
     from polarbev.ablation.runner import Execution, Results, complete_runs
     from polarbev.ablation.store import find_folders
     from polarbev.ablation.tables import row_names, select_tables
-    from polarbev.benchmark.environment import environment
     from polarbev.cli import INTERRUPTED_STATUS
     from polarbev.filelock import LockedError, file_lock
     from polarbev.training.distributed import pick_device
@@ -193,7 +193,7 @@ def run(args: argparse.Namespace) -> int:
         "base": args.base,
         "settings": asdict(settings),
         "budget": settings.budget(),
-        "environment": {key: value for key, value in environment(device).items() if key != "command"},
+        "environment": run_environment(device),
     }
 
     def records(results: Results) -> list[dict]:

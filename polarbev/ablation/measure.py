@@ -1,4 +1,5 @@
-"""The numbers of a trained ablation row: its validation scores, its parameter count, its frame rate."""
+"""The numbers of a trained ablation row: its validation scores, its parameter count, its frame rate,
+and the environment it was trained and timed in."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ from typing import Any
 import torch
 
 from polarbev.benchmark.end_to_end import random_inputs, variant_call
+from polarbev.benchmark.environment import environment
 from polarbev.benchmark.timing import latency_ms
 from polarbev.config import PolarBEVConfig
 from polarbev.model import PolarBEV
@@ -80,3 +82,9 @@ def frame_rate(model: PolarBEV, device: torch.device) -> dict[str, Any]:
         "cameras": model.config.model.num_cameras,
         "engine_error": engine_error,
     }
+
+
+def run_environment(device: torch.device) -> dict[str, Any]:
+    """What a row is trained and timed on (:func:`polarbev.benchmark.environment.environment` without
+    the command line, which the report gives once): date, commit, library versions, device, GPU."""
+    return {key: value for key, value in environment(device).items() if key != "command"}

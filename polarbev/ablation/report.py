@@ -20,7 +20,8 @@ PAPER_UNITS = {"iou": "IoU {:g}", "pq": "PQ {:g}", "params_m": "{:g} M", "fps": 
 def table_record(table: Table, runs: list[Run], results: Results, context: dict[str, Any]) -> dict[str, Any]:
     """The JSON document of ``table``: ``context`` (command, dataset, budget, environment) and a row per
     table row with its label, its run, and, once the run finished, IoU and PQ in percent on the run's
-    ``label_set``, ``params_m`` (millions), ``fps``, how it was timed and trained; ``paper`` holds the
+    ``label_set``, ``params_m`` (millions), ``fps``, how it was timed and trained, and the ``environment``
+    it ran in (None for a ``result.json`` from before rows recorded one); ``paper`` holds the
     paper's reported values (same units) where known, ``shared_with`` the other rows of the same run."""
     run_of = {row: run for run in runs for row in run.rows}
     rows = []
@@ -45,6 +46,7 @@ def table_record(table: Table, runs: list[Run], results: Results, context: dict[
                 "fps": result["timing"]["fps"],
                 "timing": result["timing"],
                 "training": result["training"],
+                "environment": result.get("environment"),
             }
         rows.append(entry)
     return {"table": table.name, "title": table.title, "note": table.note, "context": context, "rows": rows}
@@ -68,8 +70,32 @@ def _timing_text(timing: dict[str, Any]) -> str:
     return text
 
 
+def _facts(environment: dict[str, Any]) -> str:
+    """An environment as ``key value, ...``, the date left out (it differs from row to row)."""
+    return ", ".join(f"{key} {value}" for key, value in environment.items() if value is not None and key != "date_utc")
+
+
+def _environment_notes(record: dict[str, Any]) -> list[str]:
+    """A note for each environment other than the header's that rows of ``record`` ran in (a table
+    resumed on another machine or after an upgrade), and one for the rows whose environment is unrecorded."""
+    groups: dict[str | None, list[str]] = {}
+    for entry in record["rows"]:
+        if "environment" in entry:
+            facts = None if entry["environment"] is None else _facts(entry["environment"])
+            groups.setdefault(facts, []).append(f"`{entry['row']}`")
+    header = _facts(record["context"]["environment"])
+    notes = []
+    for facts, names in groups.items():
+        if facts is None:
+            notes.append(f"{', '.join(names)}: environment not recorded (a result.json from before rows recorded it).")
+        elif facts != header:
+            notes.append(f"{', '.join(names)}: trained and timed in another environment than the header's: {facts}.")
+    return notes
+
+
 def _notes(record: dict[str, Any]) -> list[str]:
-    """The notes under a table: the table's own, the label set, how FPS was timed, shared runs, pending rows."""
+    """The notes under a table: the table's own, the label set, how FPS was timed, the rows' environments
+    where they differ from the header's, shared runs, pending rows."""
     rows = record["rows"]
     notes = [record["note"]] if record["note"] else []
     label_sets = sorted({entry["label_set"] for entry in rows if "label_set" in entry})
@@ -83,6 +109,7 @@ def _notes(record: dict[str, Any]) -> list[str]:
         if "timing" in entry:
             timings.setdefault(_timing_text(entry["timing"]), []).append(f"`{entry['row']}`")
     notes += [f"FPS of {', '.join(names)}: batch 1, random inputs, {text}." for text, names in timings.items()]
+    notes += _environment_notes(record)
     for entry in rows:
         if entry["shared_with"]:
             others = ", ".join(f"`{name}`" for name in entry["shared_with"])
@@ -109,7 +136,8 @@ def table_markdown(record: dict[str, Any]) -> str:
 
 
 def header_markdown(context: dict[str, Any]) -> str:
-    """What every report file starts with: the command, the dataset, the budget, the environment."""
+    """What every report file starts with: the command, the dataset, the budget, the environment of the
+    command that wrote it (which is every row's unless a table's notes say otherwise)."""
     facts = ", ".join(f"{key} {value}" for key, value in context["environment"].items() if value is not None)
     settings = context["settings"]
     validation = f"the first {settings['max_val_samples']} val samples" if settings["max_val_samples"] else "val"
@@ -130,7 +158,7 @@ def header_markdown(context: dict[str, Any]) -> str:
             "(`polarbev.config.ABLATION_VARIANTS`) to it",
             "- Each row's numbers come from its own training run (rows with equal configurations share one), "
             "trained, validated and timed by this command; params: trainable parameters of the model.",
-            f"- Environment: {facts}",
+            f"- Environment of this command (each row's, unless its table's notes name another): {facts}",
             "",
         ]
     )

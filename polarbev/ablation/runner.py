@@ -8,7 +8,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from polarbev.ablation.measure import frame_rate, parameter_count, validation_scores
+from polarbev.ablation.measure import frame_rate, parameter_count, run_environment, validation_scores
 from polarbev.ablation.plan import Run, section_overrides
 from polarbev.ablation.store import AblationSettings, RunFolder, differences
 from polarbev.config import preset
@@ -139,6 +139,7 @@ def complete_run(run: Run, folder: RunFolder, settings: AblationSettings, execut
         "validation": scores,
         "params": params,
         "timing": timing,
+        "environment": run_environment(device),
     }
     folder.finish(result)
     return result
