@@ -70,9 +70,11 @@ def _timing_text(timing: dict[str, Any]) -> str:
     return text
 
 
-def _facts(environment: dict[str, Any]) -> str:
-    """An environment as ``key value, ...``, the date left out (it differs from row to row)."""
-    return ", ".join(f"{key} {value}" for key, value in environment.items() if value is not None and key != "date_utc")
+def _facts(environment: dict[str, Any], with_date: bool = False) -> str:
+    """An environment as ``key value, ...``; the date only ``with_date`` (it differs from row to row)."""
+    return ", ".join(
+        f"{key} {value}" for key, value in environment.items() if value is not None and (with_date or key != "date_utc")
+    )
 
 
 def _environment_notes(record: dict[str, Any]) -> list[str]:
@@ -138,7 +140,7 @@ def table_markdown(record: dict[str, Any]) -> str:
 def header_markdown(context: dict[str, Any]) -> str:
     """What every report file starts with: the command, the dataset, the budget, the environment of the
     command that wrote it (which is every row's unless a table's notes say otherwise)."""
-    facts = ", ".join(f"{key} {value}" for key, value in context["environment"].items() if value is not None)
+    facts = _facts(context["environment"], with_date=True)
     settings = context["settings"]
     validation = f"the first {settings['max_val_samples']} val samples" if settings["max_val_samples"] else "val"
     per_step = settings["global_batch"] or settings["batch_size"]
