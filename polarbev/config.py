@@ -16,6 +16,8 @@ from typing import Any, Literal
 GridKind = Literal["polar", "rectangular"]
 VisibilityMode = Literal["mask", "keep", "ignore"]
 ViewTransform = Literal["height", "depth"]
+Rasterisation = Literal["paper", "exact"]
+RASTERISATIONS: tuple[Rasterisation, ...] = ("paper", "exact")
 
 CAMERA_NAMES: tuple[str, ...] = (
     "CAM_FRONT_LEFT",
@@ -55,6 +57,10 @@ class BEVGridConfig:
             round((self.x_range[1] - self.x_range[0]) / self.resolution),
             round((self.y_range[1] - self.y_range[0]) / self.resolution),
         )
+
+    def same_cells(self, other: BEVGridConfig) -> bool:
+        """Whether ``other`` has the same cells (ranges and resolution), whatever its rasterisation."""
+        return (self.x_range, self.y_range, self.resolution) == (other.x_range, other.y_range, other.resolution)
 
     @property
     def half_diagonal(self) -> float:
@@ -149,15 +155,20 @@ class ModelConfig:
         ring_conv: circular padding on the angular axis (False: zero padding, the ablation).
         decomposed_embedding: PED, angle + radius queries (False: one embedding per cell).
         learned_camera_weights: sigmoid camera weights (False: plain masked sum).
-        auxiliary_heads: a segmentation head after every iteration before the last.
-        pretrained_encoder: path to a local EfficientNet ImageNet state dict, or None.
+        auxiliary_heads: deep supervision as the authors train: after every iteration but the last, heads of
+            [Linear -> LayerNorm -> ReLU -> Linear] on the query features predict segmentation, centerness
+            and offset (:class:`polarbev.model.auxiliary.AuxiliaryHeads`); training only (the paper's
+            parameter counts include them; eval-mode forwards, the inference engine and export skip them).
+        pretrained_encoder: ImageNet weights of the encoder: ``"imagenet"`` (efficientnet-pytorch's published
+            weights, downloaded once into the torch hub cache), a path to a local EfficientNet state dict,
+            or None (random init).
         encoder_name: the ``efficientnet-pytorch`` variant (B4 in the paper).
         view_transform: how image features reach the BEV grid. ``"height"`` (PolarBEV): sampling at
             an estimated surface over ``num_iterations`` iterations. ``"depth"`` (the paper's
             Lift-Splat control): a categorical depth per feature pixel and a splat of the lifted
             features into the grid cells (:mod:`polarbev.model.depth_transform`); it has no queries,
             surface or iterations, so ``num_iterations``, ``z_hypothesis``, ``decomposed_embedding``,
-            ``learned_camera_weights`` and ``auxiliary_heads`` do not apply (auxiliary heads are refused).
+            ``learned_camera_weights`` and ``auxiliary_heads`` do not apply (it builds no auxiliary heads).
         depth_bins: (start, stop, step) metres of the depth model's bins, ``[start, stop)`` in steps
             of ``step`` (2..50 m at 1 m: 48 bins, as Lift-Splat and FIERY); each bin lifts to its centre.
     """
@@ -170,7 +181,7 @@ class ModelConfig:
     ring_conv: bool = True
     decomposed_embedding: bool = True
     learned_camera_weights: bool = True
-    auxiliary_heads: bool = False
+    auxiliary_heads: bool = True
     pretrained_encoder: str | None = None
     encoder_name: str = "efficientnet-b4"
     view_transform: ViewTransform = "height"
@@ -195,8 +206,6 @@ class ModelConfig:
                 f"ModelConfig.depth_bins must be (start, stop, step) metres with 0 < start < stop and step > 0, "
                 f"got {self.depth_bins}"
             )
-        if self.view_transform == "depth" and self.auxiliary_heads:
-            raise ValueError("ModelConfig: auxiliary heads follow the height iterations; the depth transform has none")
 
     @property
     def num_depth_bins(self) -> int:
@@ -334,7 +343,7 @@ def masked_sum(config: PolarBEVConfig | None = None) -> PolarBEVConfig:
 
 
 def auxiliary_heads(config: PolarBEVConfig | None = None, enabled: bool = True) -> PolarBEVConfig:
-    """Auxiliary segmentation heads after every iteration but the last."""
+    """Deep supervision after every iteration but the last (on by default; ``enabled=False`` turns it off)."""
     return with_model(config, auxiliary_heads=enabled)
 
 
@@ -411,7 +420,7 @@ PRESETS = {
     "zero_padding": zero_padding,
     "per_cell_embedding": per_cell_embedding,
     "masked_sum": masked_sum,
-    "auxiliary_heads": auxiliary_heads,
+    "no_auxiliary_heads": functools.partial(auxiliary_heads, enabled=False),
     "tiny": tiny,
     "depth": depth_transform,
     **{f"ablation/{row}": functools.partial(ablation_config, row) for row in ABLATION_VARIANTS},

@@ -104,7 +104,7 @@ def test_merged_heads_refuse_unfolded_heads():
         MergedHeads(Heads(8, circular=True))
 
 
-@pytest.mark.parametrize("config_name", ["tiny", "auxiliary_heads"])
+@pytest.mark.parametrize("config_name", ["tiny", "no_auxiliary_heads"])
 def test_cpu_engine_equals_the_eager_model(config_name):
     generator, seed = fresh_generator()
     model = random_model(config_name, generator)
