@@ -26,7 +26,8 @@ class LossConfig:
     Attributes:
         class_weights: cross-entropy weight of (background, vehicle).
         top_k_ratio: fraction of the valid pixels of each sample kept by the top-k cross-entropy.
-        aux_weight: weight of the top-k cross-entropy of each auxiliary (earlier-iteration) logit map.
+        aux_weight: weight of each deep-supervision (earlier-iteration) prediction's loss, in each of the three
+            tasks (0.5, the authors').
         use_uncertainty: learn the task weights ``w_s, w_c, w_o``; when off they stay fixed at 0, so the
             total is ``S + C / 2 + O / 2``.
     """
@@ -106,15 +107,21 @@ def offset_l1(prediction: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return error.sum() / keep.sum().clamp(min=1)
 
 
+TASKS = ("segmentation", "centerness", "offset")
+"""The three tasks, in the order of their uncertainty weights ``w_s, w_c, w_o``."""
+
+
 class PolarBEVLoss(nn.Module):
     """Total loss with FIERY's uncertainty weighting.
 
-    ``L = exp(-w_s) S + exp(-w_c) C / 2 + exp(-w_o) O / 2 + (w_s + w_c + w_o) / 2`` where
-    ``S = topk_ce(segmentation) + aux_weight * sum_i topk_ce(aux_segmentation[i])`` (the auxiliary
-    per-iteration terms are part of the segmentation task, so they share its weight ``w_s``),
-    ``C`` = :func:`centerness_mse` and ``O`` = :func:`offset_l1`. ``w_*`` are learnable scalars
-    initialised to 0 (fixed 0 buffers when ``use_uncertainty`` is off); give them to the optimiser
-    with the model parameters.
+    ``L = exp(-w_s) S + exp(-w_c) C / 2 + exp(-w_o) O / 2 + (w_s + w_c + w_o) / 2`` where, with the
+    deep-supervision predictions ``auxiliary[i]`` of iterations 1..T-1 (the authors' recipe),
+    ``S = topk_ce(segmentation) + aux_weight * sum_i topk_ce(auxiliary[i].segmentation)``,
+    ``C = mse(centerness) + aux_weight * sum_i mse(auxiliary[i].centerness)`` (:func:`centerness_mse`) and
+    ``O = l1(offset) + aux_weight * sum_i l1(auxiliary[i].offset)`` (:func:`offset_l1`): each iteration's
+    terms are part of their task, so they share its weight. ``w_*`` are learnable scalars initialised
+    to 0 (fixed 0 buffers when ``use_uncertainty`` is off); give them to the optimiser with the model
+    parameters.
     """
 
     def __init__(self, config: LossConfig | None = None) -> None:
@@ -127,49 +134,57 @@ class PolarBEVLoss(nn.Module):
             else:
                 self.register_buffer(name, torch.zeros(()))
 
-    def _segmentation_ce(self, logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-        return topk_cross_entropy(logits, target, self.class_weights, self.config.top_k_ratio)
+    def _task_loss(self, name: str, prediction: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        if name == "segmentation":
+            return topk_cross_entropy(prediction, target, self.class_weights, self.config.top_k_ratio)
+        if name == "centerness":
+            return centerness_mse(prediction, target)
+        return offset_l1(prediction, target)
+
+    def _task_losses(
+        self,
+        name: str,
+        outputs: dict[str, torch.Tensor | list[dict[str, torch.Tensor]]],
+        targets: dict[str, torch.Tensor],
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(loss of the main map, ``aux_weight`` x the summed losses of the deep-supervision maps) of task ``name``."""
+        main = self._task_loss(name, outputs[name], targets[name])
+        auxiliary = main.new_zeros(())
+        for predictions in outputs.get("auxiliary", []):
+            auxiliary = auxiliary + self._task_loss(name, predictions[name], targets[name])
+        return main, self.config.aux_weight * auxiliary
 
     def forward(
-        self, outputs: dict[str, torch.Tensor | list[torch.Tensor]], targets: dict[str, torch.Tensor]
+        self, outputs: dict[str, torch.Tensor | list[dict[str, torch.Tensor]]], targets: dict[str, torch.Tensor]
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Total loss and its components.
 
         Args:
             outputs: "segmentation" (B, 2, X, Y) logits, "centerness" (B, 1, X, Y) in [0, 1],
-                "offset" (B, 2, X, Y) cells, optional "aux_segmentation" list of (B, 2, X, Y) logits.
+                "offset" (B, 2, X, Y) cells, optional "auxiliary" list of dicts with the same three keys
+                and shapes (the deep-supervision predictions).
             targets: "segmentation" (B, X, Y) int64, "centerness" (B, 1, X, Y), "offset" (B, 2, X, Y).
 
         Returns:
             ``(total, components)``: total is a 0-dim fp32 tensor with a graph; components are
-            detached 0-dim fp32 tensors "total", "segmentation" (main map's top-k CE),
-            "segmentation_aux" (``aux_weight * sum`` of the auxiliary CEs, 0 when none),
-            "centerness", "offset", "w_s", "w_c", "w_o" (call ``.item()`` when logging).
+            detached 0-dim fp32 tensors "total", "segmentation", "centerness", "offset" (the main maps'
+            losses), "segmentation_aux", "centerness_aux", "offset_aux" (``aux_weight * sum`` of the
+            deep-supervision losses, 0 when none), "w_s", "w_c", "w_o" (call ``.item()`` when logging).
         """
         device_type = outputs["segmentation"].device.type
         with torch.autocast(device_type=device_type, enabled=False):
-            seg_main = self._segmentation_ce(outputs["segmentation"], targets["segmentation"])
-            seg_aux = seg_main.new_zeros(())
-            for aux_logits in outputs.get("aux_segmentation", []):
-                seg_aux = seg_aux + self._segmentation_ce(aux_logits, targets["segmentation"])
-            segmentation = seg_main + self.config.aux_weight * seg_aux
-            centerness = centerness_mse(outputs["centerness"], targets["centerness"])
-            offset = offset_l1(outputs["offset"], targets["offset"])
+            tasks = {name: self._task_losses(name, outputs, targets) for name in TASKS}
             w_s, w_c, w_o = self.w_s.float(), self.w_c.float(), self.w_o.float()
+            (seg, seg_aux), (centre, centre_aux), (offset, offset_aux) = tasks.values()
             total = (
-                torch.exp(-w_s) * segmentation
-                + 0.5 * torch.exp(-w_c) * centerness
-                + 0.5 * torch.exp(-w_o) * offset
+                torch.exp(-w_s) * (seg + seg_aux)
+                + 0.5 * torch.exp(-w_c) * (centre + centre_aux)
+                + 0.5 * torch.exp(-w_o) * (offset + offset_aux)
                 + 0.5 * (w_s + w_c + w_o)
             )
-        components = {
-            "total": total,
-            "segmentation": seg_main,
-            "segmentation_aux": self.config.aux_weight * seg_aux,
-            "centerness": centerness,
-            "offset": offset,
-            "w_s": w_s,
-            "w_c": w_c,
-            "w_o": w_o,
-        }
+        components = {"total": total}
+        for name, (main, auxiliary) in tasks.items():
+            components[name] = main
+            components[f"{name}_aux"] = auxiliary
+        components.update(w_s=w_s, w_c=w_c, w_o=w_o)
         return total, {name: value.detach() for name, value in components.items()}

@@ -21,7 +21,8 @@ PAPER_PARAMETERS_M = {
     **{f"ablation/rad{bins}": 7.5 for bins in (50, 100, 142)},
 }
 """Millions of parameters in the paper's iteration table (7.3 / 7.4 / 7.5 / 7.8 M) and resolution
-table (7.5 / 7.6 M: every row of ours lies within the tolerance of both; 7.5 is checked)."""
+table (7.5 / 7.6 M, which row has which is not given; every row of ours, 7.46-7.53 M, is checked against
+7.5), within 0.05 M (deep-supervision heads included)."""
 
 
 def test_every_ablation_row_has_a_preset_on_the_papers_ablation_base():
@@ -52,7 +53,7 @@ def test_parameter_counts_match_the_papers_tables(name):
     with torch.device("meta"):
         model = PolarBEV(cfg.preset(name))
     millions = parameter_breakdown(model)["total"] / 1e6
-    assert abs(millions - PAPER_PARAMETERS_M[name]) <= 0.15, f"{name}: {millions:.3f} M"
+    assert abs(millions - PAPER_PARAMETERS_M[name]) <= 0.05, f"{name}: {millions:.3f} M"
 
 
 def distinct_presets() -> list[str]:
@@ -73,7 +74,8 @@ def test_each_ablation_preset_runs_forward_and_backward(name):
     lidar2img = ring_rig_lidar2img(6, (64, 128)).unsqueeze(0)
     outputs = model(torch.randn(1, 6, 3, 64, 128), lidar2img)
     assert outputs["segmentation"].shape == (1, 2, 200, 200)
-    loss = outputs["segmentation"].square().mean() + outputs["offset"].abs().mean() + outputs["centerness"].mean()
+    maps = [outputs, *outputs["auxiliary"]]  # the main heads and the deep-supervision heads
+    loss = sum(m["segmentation"].square().mean() + m["offset"].abs().mean() + m["centerness"].mean() for m in maps)
     loss.backward()
     assert torch.isfinite(loss)
     missing = [n for n, p in model.named_parameters() if p.requires_grad and p.grad is None]

@@ -124,11 +124,6 @@ def test_depth_model_forward_backward_and_outputs(kind):
     assert model.depth_transform.blocks[0][0].weight.grad.abs().sum() > 0
 
 
-def test_depth_model_refuses_auxiliary_heads():
-    with pytest.raises(ValueError, match="depth transform"):
-        cfg.with_model(cfg.tiny(), view_transform="depth", auxiliary_heads=True)
-
-
 def test_inference_engine_of_the_depth_model_equals_the_eager_model():
     torch.manual_seed(0)
     model = PolarBEV(small_depth_config()).eval()

@@ -80,6 +80,8 @@ def test_torch_export_runs_any_batch_and_keeps_the_fused_ops_as_custom_ops(model
         expected = FlatOutputs(model)(images, lidar2img)
     reference_program = export_program(model)
     assert custom_ops_in(reference_program) == set()
+    targets = {str(node.target) for node in reference_program.graph.nodes}
+    assert not any("layer_norm" in target for target in targets), "the deep-supervision heads are training-only"
     pytest.importorskip("triton")
     monkeypatch.setenv("TRITON_INTERPRET", "1")
     with set_backend("triton"):

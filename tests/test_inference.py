@@ -120,7 +120,9 @@ def test_cpu_engine_equals_the_eager_model(config_name):
         torch.testing.assert_close(outputs[name], expected[name], rtol=1e-4, atol=1e-4, msg=f"{name} seed={seed}")
     for name, value in expected["polar"].items():
         torch.testing.assert_close(outputs["polar"][name], value, rtol=1e-4, atol=1e-4, msg=f"polar {name} seed={seed}")
-    assert outputs["aux_segmentation"] == []
+    assert outputs["auxiliary"] == []
+    assert engine.folded_batchnorms == sum(isinstance(module, nn.BatchNorm2d) for module in model.modules())
+    assert engine.unfolded_batchnorms == 0
     assert agreement(expected, outputs)["vehicle_iou"] >= 0.99
     # the model given is untouched: same weights, same BatchNorms
     assert all(torch.equal(value, model.state_dict()[key]) for key, value in state.items())

@@ -38,7 +38,7 @@ def make_outputs_targets(seed: int = 0, shape: tuple[int, int, int] = (2, 6, 7))
         "segmentation": torch.randn(b, 2, x, y, generator=generator, requires_grad=True),
         "centerness": torch.rand(b, 1, x, y, generator=generator, requires_grad=True),
         "offset": torch.randn(b, 2, x, y, generator=generator, requires_grad=True),
-        "aux_segmentation": [],
+        "auxiliary": [],
     }
     offset_target = torch.randn(b, 2, x, y, generator=generator)
     offset_target[:, :, : x // 2] = IGNORE_INDEX
@@ -134,14 +134,17 @@ def test_gradient_flows_to_task_weights() -> None:
     assert outputs["segmentation"].grad.abs().sum() > 0
 
 
-def test_auxiliary_terms_weighted_half_inside_segmentation() -> None:
+def test_auxiliary_terms_weighted_half_inside_each_task() -> None:
     outputs, targets = make_outputs_targets()
     base, base_parts = PolarBEVLoss()(outputs, targets)
-    outputs["aux_segmentation"] = [outputs["segmentation"], outputs["segmentation"]]
+    main = {name: outputs[name] for name in ("segmentation", "centerness", "offset")}
+    outputs["auxiliary"] = [main, main]
     total, parts = PolarBEVLoss()(outputs, targets)
-    s = base_parts["segmentation"].item()
-    assert parts["segmentation_aux"].item() == pytest.approx(0.5 * 2 * s)
-    assert total.item() == pytest.approx(base.item() + s, rel=1e-6)
+    s, c, o = (base_parts[name].item() for name in ("segmentation", "centerness", "offset"))
+    for name, value in (("segmentation", s), ("centerness", c), ("offset", o)):
+        assert parts[f"{name}_aux"].item() == pytest.approx(0.5 * 2 * value)
+    # at w = 0: S + C / 2 + O / 2 grows by the two copies at half weight each
+    assert total.item() == pytest.approx(base.item() + s + 0.5 * c + 0.5 * o, rel=1e-6)
 
 
 def test_without_uncertainty_weights_are_fixed() -> None:
@@ -155,7 +158,7 @@ def test_without_uncertainty_weights_are_fixed() -> None:
 
 def test_low_precision_outputs_are_computed_in_fp32() -> None:
     outputs, targets = make_outputs_targets()
-    half = {key: value.detach().bfloat16() for key, value in outputs.items() if key != "aux_segmentation"}
+    half = {key: value.detach().bfloat16() for key, value in outputs.items() if key != "auxiliary"}
     reference = {key: value.float() for key, value in half.items()}
     total, _ = PolarBEVLoss()(half, targets)
     expected, _ = PolarBEVLoss()(reference, targets)

@@ -1,5 +1,6 @@
 """The PolarBEV network: shapes, size, ablations, and errors on bad input."""
 
+import functools
 import logging
 import math
 
@@ -40,7 +41,14 @@ def test_output_shapes(setting, size, iterations, cameras):
     assert outputs["centerness"].shape == (2, 1, grid_x, grid_y)
     assert outputs["polar"]["segmentation"].shape == (2, 2, 400, 100)
     assert outputs["heights"].shape == (2, iterations, 400, 100)
-    assert outputs["aux_segmentation"] == []
+    # deep supervision (training mode, the default of a new module) after iterations 1..T-1
+    assert len(outputs["auxiliary"]) == iterations - 1
+    for predictions in outputs["auxiliary"]:
+        assert {name: value.shape for name, value in predictions.items()} == {
+            "segmentation": (2, 2, grid_x, grid_y),
+            "offset": (2, 2, grid_x, grid_y),
+            "centerness": (2, 1, grid_x, grid_y),
+        }
 
 
 def test_real_forward_of_the_default_model_one_camera():
@@ -58,9 +66,9 @@ def test_real_forward_of_the_default_model_one_camera():
 
 def test_parameter_count_matches_the_paper():
     counts = {t: parameter_breakdown(meta_model(cfg.with_iterations(None, t)))["total"] / 1e6 for t in (1, 2, 3, 6)}
-    assert counts[2] == pytest.approx(7.4, abs=0.15)
+    assert counts[2] == pytest.approx(7.4, abs=0.05)
     for iterations, paper in ((1, 7.3), (3, 7.5), (6, 7.8)):
-        assert counts[iterations] == pytest.approx(paper, abs=0.15)
+        assert counts[iterations] == pytest.approx(paper, abs=0.05)
     assert counts[1] < counts[2] < counts[3] < counts[6]
     table = format_breakdown(parameter_breakdown(meta_model(cfg.PolarBEVConfig())))
     print(table)
@@ -69,7 +77,14 @@ def test_parameter_count_matches_the_paper():
 
 @pytest.mark.parametrize(
     "variant",
-    [cfg.rectangular_grid, cfg.zero_padding, cfg.per_cell_embedding, cfg.masked_sum, cfg.auxiliary_heads],
+    [
+        cfg.rectangular_grid,
+        cfg.zero_padding,
+        cfg.per_cell_embedding,
+        cfg.masked_sum,
+        functools.partial(cfg.auxiliary_heads, enabled=False),
+    ],
+    ids=["rectangular", "zero_padding", "per_cell_embedding", "masked_sum", "no_auxiliary_heads"],
 )
 def test_ablations_train_end_to_end(variant):
     """Every ablation runs forward and backward on the tiny preset, and the loss reaches the heights."""
@@ -80,8 +95,9 @@ def test_ablations_train_end_to_end(variant):
     outputs = model(torch.randn(2, 6, 3, 64, 128), lidar2img)
     assert outputs["segmentation"].shape == (2, 2, 80, 80)
     expected_aux = config.model.num_iterations - 1 if config.model.auxiliary_heads else 0
-    assert len(outputs["aux_segmentation"]) == expected_aux
-    heads = [outputs[name] for name in ("segmentation", "offset", "centerness")] + outputs["aux_segmentation"]
+    assert len(outputs["auxiliary"]) == expected_aux
+    heads = [outputs[name] for name in ("segmentation", "offset", "centerness")]
+    heads += [value for predictions in outputs["auxiliary"] for value in predictions.values()]
     sum(head.square().mean() for head in heads).backward()
     assert model.surface.offset.weight.grad.abs().sum() > 0, "the surface must learn through the sampled heights"
     assert model.image_encoder.fuse[-1].weight.grad.abs().sum() > 0

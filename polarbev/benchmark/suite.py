@@ -100,14 +100,18 @@ def engine_agreement(
 ) -> dict[str, dict[str, float]]:
     """The engine in each of float32, bfloat16 and float16 against the eager float32 model
     (reference ops on the CPU, kernels on CUDA) on one sample: vehicle IoU of the argmax maps and
-    the largest differences."""
+    the largest differences, and how many BatchNorms the engine folded and left."""
     images, lidar2img = images.to(device), lidar2img.to(device)
     with torch.inference_mode(), set_backend("auto"):
         expected = model(images, lidar2img)
     scores = {}
     for name, dtype in DTYPES.items():
         engine = optimize(model, images, lidar2img, dtype=dtype)
-        scores[f"engine {name}"] = agreement(expected, engine(images, lidar2img))
+        scores[f"engine {name}"] = {
+            **agreement(expected, engine(images, lidar2img)),
+            "folded_batchnorms": engine.folded_batchnorms,
+            "unfolded_batchnorms": engine.unfolded_batchnorms,
+        }
     return scores
 
 

@@ -40,7 +40,7 @@ class InferenceEngine(nn.Module):
     into the engine's input buffers, converted). It returns the model's dict: ``segmentation``
     (B, 2, X, Y), ``offset`` (B, 2, X, Y), ``centerness`` (B, 1, X, Y), ``polar`` (the same maps on
     the (A, R) grid) and ``heights`` (B, T, A, R) metres, in the engine's dtype (heights float32).
-    The head maps are views of one stacked tensor per grid. ``aux_segmentation`` is always an empty
+    The head maps are views of one stacked tensor per grid. ``auxiliary`` is always an empty
     list: the auxiliary heads only supervise training, and the engine does not run them.
 
     With a CUDA graph, each input shape (B, N) is captured once, on its first call (a second or
@@ -49,6 +49,9 @@ class InferenceEngine(nn.Module):
     so the graph keeps the fastest. The outputs are fresh tensors when ``copy_outputs`` (the
     default); otherwise they are the graph's static outputs, overwritten by the next call of the
     same shape. Host inputs are copied in synchronously, so their buffers may be reused at once.
+
+    ``folded_batchnorms`` is the number of BatchNorms folded into their convolutions and
+    ``unfolded_batchnorms`` the number left in the rewritten model (0 for every PolarBEV variant).
     """
 
     def __init__(
@@ -80,7 +83,8 @@ class InferenceEngine(nn.Module):
         check_inputs(example_images, example_lidar2img, self.config)
         fold_dtype = torch.float64 if weight.dtype == torch.float64 else torch.float32
         images = model.normalize(example_images.to(self.device), fold_dtype).to(fold_dtype)  # as _convert does
-        self.model = rewrite(model, images, example_lidar2img.to(self.device, torch.float32))
+        self.model, self.folded_batchnorms = rewrite(model, images, example_lidar2img.to(self.device, torch.float32))
+        self.unfolded_batchnorms = sum(isinstance(module, nn.BatchNorm2d) for module in self.model.modules())
         self._cast(self.dtype, self.channels_last)
         if self.model.depth_transform is None:  # the height-based transform's input-independent start
             with torch.inference_mode():
@@ -180,7 +184,7 @@ class InferenceEngine(nn.Module):
         else:
             cartesian, polar, heights = self.run(*self._convert(images, lidar2img, self.dtype))
         outputs: dict[str, object] = split_heads(cartesian)
-        outputs["aux_segmentation"] = []
+        outputs["auxiliary"] = []
         outputs["polar"] = split_heads(polar)
         outputs["heights"] = heights
         return outputs
@@ -213,11 +217,12 @@ def full_float32() -> Iterator[None]:
         torch.set_float32_matmul_precision(precision)
 
 
-def rewrite(model: PolarBEV, images: torch.Tensor, lidar2img: torch.Tensor) -> PolarBEV:
+def rewrite(model: PolarBEV, images: torch.Tensor, lidar2img: torch.Tensor) -> tuple[PolarBEV, int]:
     """An eval-mode copy of ``model`` in the dtype of ``images`` with its BatchNorms folded into the
     convolutions before them, the ring convs' ReLUs and residual adds in their epilogues
     (:func:`polarbev.model.ring_layers.fuse_epilogues`), the three heads merged
-    (:class:`MergedHeads`) and no auxiliary heads; ``model`` is untouched.
+    (:class:`MergedHeads`) and no auxiliary heads; ``model`` is untouched. Returns the copy and the
+    number of BatchNorms folded.
 
     ``images`` and ``lidar2img`` (float32 or float64, on the model's device) drive the search for conv-BN
     pairs, and the folded copy must reproduce the original's segmentation logits on them within
@@ -244,7 +249,7 @@ def rewrite(model: PolarBEV, images: torch.Tensor, lidar2img: torch.Tensor) -> P
     )
     rewritten.heads = MergedHeads(rewritten.heads)
     rewritten.auxiliary_heads = nn.ModuleList()
-    return rewritten
+    return rewritten, len(pairs)
 
 
 def optimize(

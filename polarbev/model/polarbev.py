@@ -8,7 +8,8 @@ from torch import nn
 from polarbev import ops
 from polarbev.config import BEVGridConfig, PolarBEVConfig
 from polarbev.geometry import cartesian_to_polar_indices, query_cell_centres
-from polarbev.model.bev_encoder import BEVEncoderDecoder, Head, Heads
+from polarbev.model.auxiliary import AuxiliaryHeads
+from polarbev.model.bev_encoder import BEVEncoderDecoder, Heads
 from polarbev.model.depth_transform import DepthViewTransform
 from polarbev.model.image_encoder import ImageEncoder
 from polarbev.model.normalization import normalize_images, pixel_statistics
@@ -33,8 +34,10 @@ class PolarBEV(nn.Module):
     - ``segmentation`` (B, 2, X, Y) logits (background, vehicle) on the Cartesian grid;
     - ``offset`` (B, 2, X, Y) instance-centre offsets in Cartesian cells;
     - ``centerness`` (B, 1, X, Y) in [0, 1];
-    - ``aux_segmentation`` list of (B, 2, X, Y) logits after iterations 1..T-1 (empty unless
-      ``config.model.auxiliary_heads``);
+    - ``auxiliary`` list of T - 1 dicts, the deep-supervision predictions after iterations 1..T-1
+      (``segmentation`` (B, 2, X, Y), ``offset`` (B, 2, X, Y), ``centerness`` (B, 1, X, Y) on the
+      Cartesian grid); computed in training mode only (``model.train()``) and only with
+      ``config.model.auxiliary_heads`` (the default), otherwise an empty list;
     - ``polar`` dict of the same three maps on the query grid, (B, *, A, R);
     - ``heights`` (B, T, A, R) metres: the surface each iteration sampled at ((B, 0, A, R) for the
       depth-based transform, ``config.model.view_transform = "depth"``, which estimates none).
@@ -78,7 +81,8 @@ class PolarBEV(nn.Module):
             for index in range(0 if depth_based else model.num_iterations)
         )
         self.auxiliary_heads = nn.ModuleList(
-            Head(channels, 2, circular) for _ in range(model.num_iterations - 1 if model.auxiliary_heads else 0)
+            AuxiliaryHeads(channels)
+            for _ in range(model.num_iterations - 1 if model.auxiliary_heads and not depth_based else 0)
         )
         self.depth_transform = DepthViewTransform(config, circular) if depth_based else None
         self.bev_encoder = BEVEncoderDecoder(channels, circular)
@@ -134,7 +138,7 @@ class PolarBEV(nn.Module):
         The polar map is resolution-free, so one model can be scored on settings 1 and 2; offsets
         are rescaled from this model's cells to ``bev``'s cells. ``bev`` must lie within R_max.
         """
-        if bev == self.config.bev:
+        if bev.same_cells(self.config.bev):
             return {name: self.to_cartesian(value) for name, value in polar.items()}
         if self.cartesian_indices is None or bev.half_diagonal > self.config.max_radius + 1e-6:
             raise ValueError(
@@ -174,13 +178,13 @@ class PolarBEV(nn.Module):
         lidar2img: torch.Tensor,
         start: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
         auxiliary: bool = True,
-    ) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor]]:
+    ) -> tuple[torch.Tensor, torch.Tensor, list[dict[str, torch.Tensor]]]:
         """The T sampling iterations from ``start`` (:meth:`initial_queries`).
 
         ``features`` (B, N, Hf, Wf, C) channels-last, ``lidar2img`` (B, N, 4, 4). Returns the content
         (B, C, A, R) after the last iteration, the heights (B, T, A, R) metres each iteration sampled
-        at, and the auxiliary heads' Cartesian logits (B, 2, X, Y) after iterations 1..T-1 (an empty
-        list unless the model has auxiliary heads and ``auxiliary``).
+        at, and the auxiliary heads' Cartesian maps after iterations 1..T-1 (``segmentation``,
+        ``offset``, ``centerness``; an empty list unless the model has auxiliary heads and ``auxiliary``).
         """
         positional, content, height_logit = start
         batch = features.shape[0]
@@ -200,7 +204,8 @@ class PolarBEV(nn.Module):
             )
             heights.append(sampled_at.reshape(batch, *self.grid_shape))
             if auxiliary and index < len(self.auxiliary_heads):
-                maps.append(self.to_cartesian(self.auxiliary_heads[index](content)))
+                predictions = self.auxiliary_heads[index](content)
+                maps.append({name: self.to_cartesian(value) for name, value in predictions.items()})
         return content, torch.stack(heights, dim=1), maps
 
     def view_transform(
@@ -209,9 +214,9 @@ class PolarBEV(nn.Module):
         lidar2img: torch.Tensor,
         start: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
         auxiliary: bool = True,
-    ) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor]]:
+    ) -> tuple[torch.Tensor, torch.Tensor, list[dict[str, torch.Tensor]]]:
         """Image features (B, N, Hf, Wf, C or C + D) -> (content (B, C, A, R), heights (B, T, A, R)
-        metres, auxiliary Cartesian logits), by the configured transform: :meth:`iterate` from
+        metres, auxiliary Cartesian maps), by the configured transform: :meth:`iterate` from
         ``start`` (default :meth:`initial_queries`) for ``"height"``; the depth splat for ``"depth"``,
         whose heights are (B, 0, A, R) (it estimates no surface) and which has no auxiliary heads."""
         if self.depth_transform is not None:
@@ -226,10 +231,10 @@ class PolarBEV(nn.Module):
         check_inputs(images, lidar2img, self.config, stem.dtype, stem.device)
         self.keep_geometry_float32()
         features = self.encode_images(self.normalize(images, stem.dtype)).contiguous()
-        content, heights, auxiliary = self.view_transform(features, lidar2img)
+        content, heights, auxiliary = self.view_transform(features, lidar2img, auxiliary=self.training)
         polar = self.heads(self.bev_encoder(content))
         outputs: dict[str, object] = {name: self.to_cartesian(value) for name, value in polar.items()}
-        outputs["aux_segmentation"] = auxiliary
+        outputs["auxiliary"] = auxiliary
         outputs["polar"] = polar
         outputs["heights"] = heights
         return outputs

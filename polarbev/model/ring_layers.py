@@ -159,14 +159,16 @@ def ring_resize(x: torch.Tensor, size: tuple[int, int], wrap: bool) -> torch.Ten
 
 
 class RingUpsampleAdd(nn.Module):
-    """Bilinear upsampling to the skip's size (wrap-aware), 1x1 conv, InstanceNorm, add the skip."""
+    """Bilinear upsampling to the skip's size (wrap-aware), 1x1 conv, BatchNorm, add the skip.
+
+    BatchNorm as in the authors' decoder (FIERY's has InstanceNorm); the inference engine folds it
+    into the 1x1 conv like every other BatchNorm. Input (B, C_in, A, R), skip (B, C_out, A', R').
+    """
 
     def __init__(self, in_channels: int, out_channels: int, wrap: bool) -> None:
         super().__init__()
         self.wrap = wrap
-        self.project = nn.Sequential(
-            nn.Conv2d(in_channels, out_channels, 1, bias=False), nn.InstanceNorm2d(out_channels, affine=True)
-        )
+        self.project = nn.Sequential(nn.Conv2d(in_channels, out_channels, 1, bias=False), nn.BatchNorm2d(out_channels))
 
     def forward(self, x: torch.Tensor, skip: torch.Tensor) -> torch.Tensor:
         upsampled = ring_resize(x, (skip.shape[-2], skip.shape[-1]), self.wrap)
