@@ -37,13 +37,23 @@ class BEVGridConfig:
     Cell (i, j) has its centre at ``(x_min + (i + 0.5) * resolution, y_min + (j + 0.5) *
     resolution)`` metres in the BEV frame (x forward, y left); tensors are indexed
     ``[..., x_index, y_index]``.
+
+    ``rasterisation`` is how a box's footprint becomes label cells (:func:`polarbev.data.labels.rasterise`):
+    ``"paper"`` (the default, the convention of the paper's, FIERY's and Lift-Splat's numbers: corners
+    rounded to the nearest cell index, the polygon filled with its boundary, the instance centre the
+    rounded mean cell) or ``"exact"`` (the cells whose centre lies inside the footprint, centre the
+    exact mean cell). It changes the labels only, never the cells: :meth:`same_cells` compares grids
+    without it.
     """
 
     x_range: tuple[float, float] = (-50.0, 50.0)
     y_range: tuple[float, float] = (-50.0, 50.0)
     resolution: float = 0.5
+    rasterisation: Rasterisation = "paper"
 
     def __post_init__(self) -> None:
+        if self.rasterisation not in RASTERISATIONS:
+            raise ValueError(f"BEVGridConfig.rasterisation must be one of {RASTERISATIONS}, got {self.rasterisation!r}")
         for name, (low, high) in (("x_range", self.x_range), ("y_range", self.y_range)):
             if not high > low:
                 raise ValueError(f"BEVGridConfig.{name} must be (low, high) with high > low, got {(low, high)}")
