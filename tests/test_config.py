@@ -52,3 +52,15 @@ def test_bad_values_are_named():
         cfg.PolarBEVConfig.from_dict({"model": {"iterations": 3}})
     with pytest.raises(KeyError, match="unknown preset"):
         cfg.preset("setting3")
+
+
+def test_label_rasterisation_is_part_of_the_grid_but_not_of_its_cells():
+    exact = cfg.BEVGridConfig(rasterisation="exact")
+    assert cfg.SETTING2.rasterisation == cfg.PolarBEVConfig().bev.rasterisation == "paper"
+    assert exact != cfg.SETTING2 and exact.same_cells(cfg.SETTING2) and not exact.same_cells(cfg.SETTING1)
+    with pytest.raises(ValueError, match=r"rasterisation must be one of \('paper', 'exact'\), got 'fiery'"):
+        cfg.BEVGridConfig(rasterisation="fiery")
+    # a configuration saved before the field existed loads with the paper's convention
+    saved = cfg.PolarBEVConfig().to_dict()
+    del saved["bev"]["rasterisation"]
+    assert cfg.PolarBEVConfig.from_dict(saved).bev.rasterisation == "paper"
