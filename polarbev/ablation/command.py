@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING
 
 from polarbev.ablation.tables import ALL, TABLES
 from polarbev.config import PRESETS, PolarBEVConfig, preset, with_model
+from polarbev.model.pretrained import check_encoder_file, encoder_option, prepare_encoder_start
 from polarbev.runtime import default_loader_workers
 from polarbev.training.arguments import BATCH_SIZE, add_dataset_arguments
 
@@ -52,10 +53,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--pretrained-encoder",
-        metavar="PATH",
+        metavar="{imagenet,PATH}",
         default=None,
-        help="ImageNet weights of the EfficientNet encoder (a local state dict) that every row starts from, as "
-        "the paper's runs did (default: the base preset's, random init for the presets)",
+        help="ImageNet weights of the EfficientNet encoder that every row starts from, as the paper's runs did: "
+        "imagenet (efficientnet-pytorch's published file, downloaded once into the torch hub cache) or a local "
+        "state dict (default: the base preset's, random init for the presets)",
     )
     parser.add_argument(
         "--steps",
@@ -123,18 +125,18 @@ def command_line(args: argparse.Namespace, settings: AblationSettings) -> str:
 
 
 def base_config(base: str, pretrained_encoder: str | None) -> PolarBEVConfig:
-    """Preset ``base``, starting from the encoder weights at ``pretrained_encoder`` when given.
+    """Preset ``base``, starting from the encoder weights ``pretrained_encoder`` when given: ``imagenet``
+    (the published weights) or a local file (recorded by its absolute path).
 
     Raises:
-        FileNotFoundError: ``pretrained_encoder`` is not a file.
+        FileNotFoundError: ``pretrained_encoder`` is neither ``imagenet`` nor a file.
     """
     config = preset(base)
     if pretrained_encoder is None:
         return config
-    path = Path(pretrained_encoder)
-    if not path.is_file():
-        raise FileNotFoundError(f"--pretrained-encoder: no such file {path} (expected an EfficientNet state dict)")
-    return with_model(config, pretrained_encoder=str(path.resolve()))
+    value = encoder_option(pretrained_encoder)
+    check_encoder_file(value)
+    return with_model(config, pretrained_encoder=value)
 
 
 def settings_from_args(args: argparse.Namespace, device: torch.device) -> AblationSettings:
@@ -186,7 +188,9 @@ def run(args: argparse.Namespace) -> int:
     tables = select_tables(args.table, rows)
     device = pick_device(args.device, 0)
     settings = settings_from_args(args, device)
-    runs = plan_runs(row_names(tables), base_config(args.base, args.pretrained_encoder))
+    base = base_config(args.base, args.pretrained_encoder)
+    prepare_encoder_start(base.model.pretrained_encoder, base.model.encoder_name)
+    runs = plan_runs(row_names(tables), base)
     output = Path(args.output)
     context = {
         "command": command_line(args, settings),

@@ -10,6 +10,8 @@ import torch.nn.functional as F
 from efficientnet_pytorch import EfficientNet
 from torch import nn
 
+from polarbev.model.pretrained import IMAGENET, imagenet_weights
+
 LOGGER = logging.getLogger(__name__)
 
 
@@ -36,6 +38,16 @@ def stride16_cut(blocks: list[nn.Module]) -> tuple[int, int]:
 
 _DROPPED_PREFIXES = ("_conv_head.", "_bn1.", "_fc.", "_avg_pooling.", "_dropout.")
 
+BN_MOMENTUM = 0.1
+"""Momentum of every BatchNorm of the encoder, as the authors train it (efficientnet-pytorch's own is 0.01)."""
+
+
+def set_bn_momentum(module: nn.Module, momentum: float) -> None:
+    """Set the running-statistics momentum of every BatchNorm in ``module``."""
+    for layer in module.modules():
+        if isinstance(layer, nn.modules.batchnorm._BatchNorm):
+            layer.momentum = momentum
+
 
 class ConvBNReLU(nn.Sequential):
     """3x3 conv (no bias) -> BatchNorm -> ReLU, 'same' padding."""
@@ -55,9 +67,14 @@ class ImageEncoder(nn.Module):
 
     Input (B, 3, H, W) normalised images; output (B, out_channels, H/8, W/8).
 
-    ``pretrained``: a local EfficientNet state dict to start from; without one a warning says the
-    backbone starts from random init. ``weights_from_checkpoint=True``: the caller loads every weight
-    next, so neither is done.
+    Every BatchNorm has momentum :data:`BN_MOMENTUM`; in training mode block ``i`` of the ``len(blocks)``
+    kept ones drops its residual branch at rate ``drop_connect_rate * i / len(blocks)`` (0.2 * i / 22 for
+    B4, the authors' schedule).
+
+    ``pretrained``: ``"imagenet"`` (efficientnet-pytorch's published weights of ``name``, downloaded once
+    into the torch hub cache, :func:`polarbev.model.pretrained.imagenet_weights`) or a local EfficientNet
+    state dict to start from; without one a warning says the backbone starts from random init.
+    ``weights_from_checkpoint=True``: the caller loads every weight next, so neither is done.
     """
 
     def __init__(
@@ -72,7 +89,6 @@ class ImageEncoder(nn.Module):
         self.name = name
         backbone = EfficientNet.from_name(name)
         backbone.set_swish(memory_efficient=False)  # plain x*sigmoid(x): traceable and exportable
-        self.total_blocks = len(backbone._blocks)
         self.drop_connect_rate = backbone._global_params.drop_connect_rate or 0.0
         self.stem = nn.Sequential(backbone._conv_stem, backbone._bn0, backbone._swish)
         last_stride8, self.last_block = stride16_cut(list(backbone._blocks))
@@ -84,10 +100,11 @@ class ImageEncoder(nn.Module):
             ConvBNReLU(128, 128),
             nn.Conv2d(128, out_channels, 1),
         )
+        set_bn_momentum(self, BN_MOMENTUM)
         if weights_from_checkpoint:
             LOGGER.debug("encoder built for weights loaded next (a checkpoint): no pretrained or random-init start")
         elif pretrained is not None:
-            self.load_backbone(pretrained)
+            self.load_backbone(imagenet_weights(name) if pretrained == IMAGENET else pretrained)
         else:
             LOGGER.warning("no pretrained encoder weights given: the EfficientNet backbone starts from random init")
 
@@ -136,7 +153,7 @@ class ImageEncoder(nn.Module):
         stride8 = x
         for index, block in enumerate(self.blocks):
             previous = x
-            rate = self.drop_connect_rate * index / self.total_blocks if self.training else None
+            rate = self.drop_connect_rate * index / len(self.blocks) if self.training else None
             x = block(x, drop_connect_rate=rate)
             if x.shape[-1] < previous.shape[-1]:
                 stride8 = previous  # the last map before a resolution drop

@@ -9,8 +9,9 @@ import logging
 import os
 from typing import Any
 
-from polarbev.config import PRESETS
+from polarbev.config import PRESETS, preset
 from polarbev.data.versions import resolve_version
+from polarbev.model.pretrained import encoder_option, prepare_encoder_start
 from polarbev.training.arguments import add_data_arguments, format_overrides, parse_overrides
 from polarbev.training.config import RESUME_FIXED_FIELDS, TrainConfig
 
@@ -40,6 +41,12 @@ OPTIONS = {
 }
 """TrainConfig field -> option, for the fields of RESUME_FIXED_FIELDS (the option's dest is the field's name)."""
 
+ENCODER = "pretrained_encoder"
+"""``--pretrained-encoder``'s dest: ``model.pretrained_encoder`` of the overrides, which a resume compares with
+the checkpoint's as a field of its own (apart from the other ``--set`` items)."""
+_UNSET = object()
+"""No ``model.pretrained_encoder`` among the overrides."""
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_data_arguments(parser)
@@ -59,6 +66,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="append",
         metavar="SECTION.FIELD=VALUE",
         help="override a preset field, e.g. --set model.num_iterations=3 (repeatable; default: none)",
+    )
+    parser.add_argument(
+        "--pretrained-encoder",
+        dest=ENCODER,
+        metavar="{imagenet,PATH}",
+        help="ImageNet weights the EfficientNet encoder starts from: imagenet (efficientnet-pytorch's published "
+        "file, downloaded once into the torch hub cache) or a local state dict; sets model.pretrained_encoder "
+        "(default: the preset's, random init)",
     )
     parser.add_argument(
         "--visibility",
@@ -114,26 +129,68 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "schedule, precision, seed, ...) come from it (default: a new run)",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    parser.set_defaults(**dict.fromkeys(RESUME_FIXED_FIELDS))  # None: not given (a resume takes the checkpoint's)
+    # None: not given (a resume takes the checkpoint's)
+    parser.set_defaults(**dict.fromkeys((*RESUME_FIXED_FIELDS, ENCODER)))
+
+
+def split_encoder(overrides: dict[str, dict[str, Any]]) -> tuple[dict[str, dict[str, Any]], Any]:
+    """(``overrides`` without ``model.pretrained_encoder``, its value or ``_UNSET``)."""
+    model = dict(overrides.get("model", {}))
+    value = model.pop(ENCODER, _UNSET)
+    rest = {section: values for section, values in overrides.items() if section != "model"}
+    return rest | ({"model": model} if model else {}), value
+
+
+def join_encoder(overrides: dict[str, dict[str, Any]], value: Any) -> dict[str, dict[str, Any]]:
+    """``overrides`` with ``model.pretrained_encoder = value`` (unchanged for ``_UNSET``): the inverse of
+    :func:`split_encoder`."""
+    if value is _UNSET:
+        return overrides
+    return overrides | {"model": overrides.get("model", {}) | {ENCODER: value}}
 
 
 def _given(args: argparse.Namespace) -> dict[str, Any]:
-    """The RESUME_FIXED_FIELDS values given on the command line, as TrainConfig fields."""
+    """The RESUME_FIXED_FIELDS values given on the command line, as TrainConfig fields, the ``--set`` items
+    without ``model.pretrained_encoder``, and that (of ``--set`` or ``--pretrained-encoder``) as ``ENCODER``.
+
+    Raises:
+        ValueError: ``--pretrained-encoder`` contradicts ``--set model.pretrained_encoder``.
+    """
     given = {name: getattr(args, name) for name in RESUME_FIXED_FIELDS if getattr(args, name, None) is not None}
+    encoder = _UNSET
     if "overrides" in given:
-        given["overrides"] = parse_overrides(given["overrides"])
+        given["overrides"], encoder = split_encoder(parse_overrides(given["overrides"]))
+    if args.pretrained_encoder is not None:
+        option = encoder_option(args.pretrained_encoder)
+        if encoder is not _UNSET and encoder != option:
+            raise ValueError(f"--pretrained-encoder {option} contradicts --set {ENCODER}={encoder}")
+        encoder = option
+    if encoder is not _UNSET:
+        given[ENCODER] = encoder
     if "global_batch" in given:
         given["global_batch"] = given["global_batch"] or None
     return given
 
 
 def _as_options(name: str, value: Any) -> str:
-    """A TrainConfig field's value as the command line gives it, e.g. ``--batch-size 2``."""
+    """A TrainConfig field's value (or ``ENCODER``'s) as the command line gives it, e.g. ``--batch-size 2``."""
     if name == "overrides":
         return " ".join(f"--set {item}" for item in format_overrides(value)) or "no --set"
+    if name == ENCODER:
+        return "no --pretrained-encoder" if value is None else f"--pretrained-encoder {value}"
     if name == "global_batch" and value is None:
         value = 0
     return f"{OPTIONS[name]} {value}"
+
+
+def _compared(saved: dict[str, Any], given: dict[str, Any]) -> dict[str, Any]:
+    """A checkpoint's RESUME_FIXED_FIELDS as :func:`_given` gives them: the overrides without the encoder
+    weights and, when ``given`` has them, those (the overrides', else the preset's) as ``ENCODER``."""
+    overrides, encoder = split_encoder(saved["overrides"])
+    compared = saved | {"overrides": overrides}
+    if ENCODER in given:
+        compared[ENCODER] = preset(saved["preset"]).model.pretrained_encoder if encoder is _UNSET else encoder
+    return compared
 
 
 def resumed_fields(checkpoint: str, given: dict[str, Any]) -> dict[str, Any]:
@@ -148,9 +205,10 @@ def resumed_fields(checkpoint: str, given: dict[str, Any]) -> dict[str, Any]:
     saved = load_checkpoint(checkpoint).get("train")
     if not isinstance(saved, dict) or not set(RESUME_FIXED_FIELDS) <= set(saved):
         raise ValueError(f"--resume {checkpoint}: the checkpoint holds no training state of `polarbev train`")
-    differ = [name for name in RESUME_FIXED_FIELDS if name in given and given[name] != saved[name]]
+    compared = _compared(saved, given)
+    differ = [name for name in (*RESUME_FIXED_FIELDS, ENCODER) if name in given and given[name] != compared[name]]
     if differ:
-        used = " ".join(_as_options(name, saved[name]) for name in differ)
+        used = " ".join(_as_options(name, compared[name]) for name in differ)
         got = " ".join(_as_options(name, given[name]) for name in differ)
         raise ValueError(
             f"--resume {checkpoint}: the checkpoint's run used {used}; got {got} (leave them out to continue as it was)"
@@ -181,7 +239,9 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     if args.resume:
         fixed = resumed_fields(args.resume, given)
     else:
+        encoder = given.pop(ENCODER, _UNSET)
         fixed = {name: DEFAULTS[name] for name in RESUME_FIXED_FIELDS} | given
+        fixed["overrides"] = join_encoder(fixed["overrides"], encoder)
         if "global_batch" not in given:
             fixed["global_batch"] = default_global_batch(args.device)
     return TrainConfig(
@@ -207,12 +267,15 @@ def run(args: argparse.Namespace) -> int:
     from polarbev.cli import INTERRUPTED_STATUS
     from polarbev.data.nuscenes_dataset import check_dataroot
     from polarbev.training.evaluation import format_results
-    from polarbev.training.loop import train
+    from polarbev.training.loop import build_model_config, train
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     cfg = config_from_args(args)
     check_dataroot(cfg.dataroot, cfg.version)
     main_rank = os.environ.get("RANK", "0") == "0"
+    if not args.resume:
+        model = build_model_config(cfg).model
+        prepare_encoder_start(model.pretrained_encoder, model.encoder_name, warn=main_rank)
     if main_rank and args.global_batch is None and not args.resume and cfg.global_batch is None:
         per_pass = cfg.batch_size * int(os.environ.get("WORLD_SIZE", "1"))
         print(
