@@ -229,3 +229,9 @@ def test_uint8_images_give_the_outputs_of_the_float_pipeline(tiny_model):
         half(pixels[:1], lidar2img[:1])  # a cast rounds the pixel statistics; the forward restores them
     assert half.pixel_mean.dtype == torch.float32
     assert torch.equal(half.normalize(pixels, torch.bfloat16), normalised.to(torch.bfloat16))
+
+
+def test_every_batchnorm_of_the_model_has_the_authors_momentum():
+    model = meta_model(cfg.PolarBEVConfig())
+    momenta = {module.momentum for module in model.modules() if isinstance(module, torch.nn.BatchNorm2d)}
+    assert momenta == {0.1}
