@@ -182,7 +182,14 @@ def fake_result(
     variant = "eager bf16 kernels" if engine_error else "engine bf16"
     return {
         "folder": f"runs/{run}",
-        "validation": {"label_set": "setting2/mask", "iou": iou, "pq": iou / 2, "sq": 0.7, "rq": 0.4},
+        "validation": {
+            "label_set": "setting2/mask",
+            "labels": "paper",
+            "iou": iou,
+            "pq": iou / 2,
+            "sq": 0.7,
+            "rq": 0.4,
+        },
         "params": params,
         "timing": {
             "fps": fps,
@@ -213,6 +220,7 @@ def test_the_report_has_the_papers_layout() -> None:
     assert lines[6] == "| T = 3 (`T3`) | — | — | — | — | 7.5 M, 22 FPS |"  # not run yet
     assert lines[7] == "| T = 6 (`T6`) | 43.00 | 21.50 | 7.80 | 17.3 | 7.8 M, 17 FPS |"
     assert "label set setting2/mask" in text and "- —: the row's run has not finished yet." in text
+    assert "labels rasterised in the paper convention" in text and record["rows"][0]["labels"] == "paper"
     assert "FPS of `T1`, `T6`: batch 1, random inputs, 6 cameras, engine bf16 on cuda:0 (H100), CUDA graph." in text
     assert "eager bf16 kernels on cuda:0 (H100) (the inference engine could not be built: RuntimeError" in text
     assert record["rows"][0]["params_m"] == pytest.approx(7.312345) and record["rows"][0]["paper"]["fps"] == 27

@@ -4,6 +4,7 @@ dataset version folder default, --resume against its checkpoint, machine-sized d
 from __future__ import annotations
 
 import argparse
+import json
 import re
 import subprocess
 import sys
@@ -143,15 +144,19 @@ def test_missing_and_corrupt_checkpoints_for_eval(tmp_path: Path, capsys: pytest
     assert "checkpoint not found" in error_line(capsys)
 
 
-def test_eval_scores_a_checkpoint_with_the_version_found(
-    synthetic_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
+def fresh_checkpoint(path: Path) -> Path:
+    """An untrained ``tiny`` model's checkpoint at ``path``."""
     from polarbev.model import PolarBEV
 
     torch.manual_seed(0)
     config = preset("tiny")
-    checkpoint = tmp_path / "fresh.pt"
-    save_checkpoint(checkpoint, {"config": config.to_dict(), "model": PolarBEV(config).state_dict(), "step": 0})
+    return save_checkpoint(path, {"config": config.to_dict(), "model": PolarBEV(config).state_dict(), "step": 0})
+
+
+def test_eval_scores_a_checkpoint_with_the_version_found(
+    synthetic_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    checkpoint = fresh_checkpoint(tmp_path / "fresh.pt")
     args = ["eval", "--dataroot", str(synthetic_root), "--checkpoint", str(checkpoint), "--device", "cpu"]
     assert cli.main([*args, "--workers", "0", "--split", "val"]) == 0
     captured = capsys.readouterr()
@@ -159,6 +164,25 @@ def test_eval_scores_a_checkpoint_with_the_version_found(
         "| grid | vehicles | IoU |" in captured.out and f"wrote {checkpoint.with_suffix('.eval.json')}" in captured.out
     )
     assert "Loading NuScenes tables for version v1.0-mini" in captured.out  # the devkit's verbose table loading
+    record = json.loads(checkpoint.with_suffix(".eval.json").read_text())
+    assert record["labels"] == "paper" and {scores["labels"] for scores in record["results"].values()} == {"paper"}
+
+
+def test_eval_labels_exact_scores_every_label_set_in_the_exact_convention(
+    synthetic_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    checkpoint = fresh_checkpoint(tmp_path / "fresh.pt")
+    output = tmp_path / "exact.json"
+    args = ["eval", "--dataroot", str(synthetic_root), "--checkpoint", str(checkpoint), "--device", "cpu"]
+    assert cli.main([*args, "--workers", "0", "--max-samples", "1", "--labels", "exact", "--output", str(output)]) == 0
+    header, *rows = (line for line in capsys.readouterr().out.splitlines() if line.startswith("| "))
+    assert header.endswith("| labels |") and rows and all(row.endswith("| exact |") for row in rows)
+    record = json.loads(output.read_text())
+    assert record["labels"] == "exact" and record["samples"] == 1 and len(record["results"]) == len(rows)
+    assert {scores["labels"] for scores in record["results"].values()} == {"exact"}
+    with pytest.raises(SystemExit) as caught:
+        cli.main([*args, "--labels", "fiery"])
+    assert caught.value.code == 2 and "argument --labels: invalid choice: 'fiery'" in capsys.readouterr().err
 
 
 # -- --resume -----------------------------------------------------------------------------------

@@ -1,17 +1,23 @@
-"""BEV label rasterisation on hand-built boxes (SPEC section 3)."""
+"""BEV label rasterisation on hand-built boxes (SPEC section 3), in the ``"exact"`` convention
+(tests/test_labels_paper.py tests the paper's)."""
 
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 import torch
 from shapely.geometry import Point, Polygon
 
-from polarbev.config import SETTING1, SETTING2, BEVGridConfig
+from polarbev import config
+from polarbev.config import BEVGridConfig
 from polarbev.data.labels import IGNORE, BEVBoxes, footprint_cells, rasterise
 from polarbev.geometry import cartesian_cell_centres
+
+SETTING1 = replace(config.SETTING1, rasterisation="exact")
+SETTING2 = replace(config.SETTING2, rasterisation="exact")
 
 
 def boxes(*specs: tuple[float, float, float, float, float, str, int]) -> BEVBoxes:

@@ -1,4 +1,5 @@
-"""The vectorised label rasteriser equals the implementation before vectorisation bit for bit.
+"""The vectorised label rasteriser equals the implementation before vectorisation bit for bit (the
+``"exact"`` convention, which that implementation had; tests/test_labels_paper.py tests the paper's).
 
 The oracle is ``tests/label_reference.py``. Scenes are random (seeded by ``fresh_generator``; replay a
 failure with ``POLARBEV_TEST_SEED=<seed>``) and crowded: hundreds of overlapping boxes of every nuScenes
@@ -7,6 +8,8 @@ counter-clockwise footprints, and boxes whose edges run exactly through cell cen
 """
 
 from __future__ import annotations
+
+from dataclasses import replace
 
 import label_reference
 import numpy as np
@@ -22,7 +25,12 @@ from polarbev.ops.testing import fresh_generator
 SETTING1_HALF_METRE = BEVGridConfig(x_range=(-50.0, 50.0), y_range=(-25.0, 25.0), resolution=0.5)
 """Setting 1's area (100 m x 50 m) at 0.5 m: 200 x 100 cells."""
 
-GRIDS = {"setting1": SETTING1, "setting1_0.5m": SETTING1_HALF_METRE, "setting2": SETTING2}
+EXACT_SETTING2 = replace(SETTING2, rasterisation="exact")
+
+GRIDS = {
+    name: replace(grid, rasterisation="exact")
+    for name, grid in {"setting1": SETTING1, "setting1_0.5m": SETTING1_HALF_METRE, "setting2": SETTING2}.items()
+}
 
 
 def rotated_boxes(rng: np.random.Generator, count: int, grid: BEVGridConfig, sizes: tuple[float, float]) -> np.ndarray:
@@ -130,7 +138,7 @@ def test_footprint_cells_equal_the_reference_in_order(grid_name: str) -> None:
 def test_degenerate_scenes_equal_the_reference(mode: str) -> None:
     _, seed = fresh_generator()
     rng = np.random.default_rng(seed)
-    inside = rotated_boxes(rng, 40, SETTING2, (1.0, 5.0))
+    inside = rotated_boxes(rng, 40, EXACT_SETTING2, (1.0, 5.0))
     scenes = {
         "empty": BEVBoxes(np.zeros((0, 4, 2)), (), np.zeros(0, np.int64)),
         "only non-vehicles": BEVBoxes(inside, ("human.pedestrian.adult",) * 40, rng.integers(1, 5, 40)),
@@ -142,5 +150,5 @@ def test_degenerate_scenes_equal_the_reference(mode: str) -> None:
     for name, scene in scenes.items():
         context = f"seed {seed}, {name}, mode {mode!r}"
         assert_bitwise_equal(
-            rasterise(scene, SETTING2, mode), label_reference.rasterise(scene, SETTING2, mode), context
+            rasterise(scene, EXACT_SETTING2, mode), label_reference.rasterise(scene, EXACT_SETTING2, mode), context
         )

@@ -26,16 +26,21 @@ def own_label_set(config: PolarBEVConfig) -> str:
     visibility-1 vehicles masked, under the name :func:`polarbev.training.train`'s validation gives
     it (``setting2/mask`` on the paper's ablation base, ``model/mask`` for a grid of neither setting)."""
     return next(
-        name for name, (bev, mode) in evaluation_label_sets(config).items() if bev == config.bev and mode == "mask"
+        name
+        for name, (bev, mode) in evaluation_label_sets(config).items()
+        if bev.same_cells(config.bev) and mode == "mask"
     )
 
 
-def validation_scores(validation: dict[str, dict[str, float]], config: PolarBEVConfig) -> dict[str, Any]:
-    """The ``label_set`` name and its IoU, PQ, SQ and RQ (fractions) of a run's final ``validation``."""
+def validation_scores(validation: dict[str, dict[str, float | str]], config: PolarBEVConfig) -> dict[str, Any]:
+    """The ``label_set`` name, its IoU, PQ, SQ and RQ (fractions) of a run's final ``validation``, and
+    ``labels``, the convention its labels were rasterised in (None for a validation from before
+    :func:`polarbev.training.evaluate` recorded it)."""
     label_set = own_label_set(config)
     if label_set not in validation:
         raise ValueError(f"the run's validation lacks the label set {label_set!r} (it has {sorted(validation)})")
-    return {"label_set": label_set, **{key: validation[label_set][key] for key in SCORE_KEYS}}
+    scores = validation[label_set]
+    return {"label_set": label_set, "labels": scores.get("labels"), **{key: scores[key] for key in SCORE_KEYS}}
 
 
 def parameter_count(model: PolarBEV) -> int:

@@ -20,9 +20,10 @@ PAPER_UNITS = {"iou": "IoU {:g}", "pq": "PQ {:g}", "params_m": "{:g} M", "fps": 
 def table_record(table: Table, runs: list[Run], results: Results, context: dict[str, Any]) -> dict[str, Any]:
     """The JSON document of ``table``: ``context`` (command, dataset, budget, environment) and a row per
     table row with its label, its run, and, once the run finished, IoU and PQ in percent on the run's
-    ``label_set``, ``params_m`` (millions), ``fps``, how it was timed and trained, and the ``environment``
-    it ran in (None for a ``result.json`` from before rows recorded one); ``paper`` holds the
-    paper's reported values (same units) where known, ``shared_with`` the other rows of the same run."""
+    ``label_set`` in the label convention ``labels`` (None when unrecorded), ``params_m`` (millions),
+    ``fps``, how it was timed and trained, and the ``environment`` it ran in (None for a ``result.json``
+    from before rows recorded one); ``paper`` holds the paper's reported values (same units) where known,
+    ``shared_with`` the other rows of the same run."""
     run_of = {row: run for run in runs for row in run.rows}
     rows = []
     for row in table.rows:
@@ -40,6 +41,7 @@ def table_record(table: Table, runs: list[Run], results: Results, context: dict[
             entry |= {
                 "folder": result["folder"],
                 "label_set": validation["label_set"],
+                "labels": validation.get("labels"),
                 "iou": 100 * validation["iou"],
                 "pq": 100 * validation["pq"],
                 "params_m": result["params"] / 1e6,
@@ -102,9 +104,11 @@ def _notes(record: dict[str, Any]) -> list[str]:
     notes = [record["note"]] if record["note"] else []
     label_sets = sorted({entry["label_set"] for entry in rows if "label_set" in entry})
     if label_sets:
+        conventions = sorted({entry.get("labels") or "unrecorded" for entry in rows if "label_set" in entry})
         notes.append(
             f"IoU and PQ (percent): the run's final validation, label set {', '.join(label_sets)} (the model's own "
-            "BEV grid, visibility-1 vehicles masked, as `polarbev train` names it)."
+            "BEV grid, visibility-1 vehicles masked, as `polarbev train` names it), labels rasterised in the "
+            f"{' / '.join(conventions)} convention (`polarbev.data.labels`)."
         )
     timings: dict[str, list[str]] = {}
     for entry in rows:

@@ -149,8 +149,9 @@ class NuScenesBEV(Dataset):
         split: a key of ``create_splits_scenes()``; for v1.0-mini "train"/"val" mean "mini_train"/"mini_val".
         image: the network input size. Each image is resized from the size of its file (not from
             ``image.original_width/height``): scale = width / file width, then the top rows are cropped.
-        label_sets: name -> (grid, visibility mode); every sample carries targets for each.
-            ``None`` means ``{"default": (SETTING2, "mask")}``.
+        label_sets: name -> (grid, visibility mode); every sample carries targets for each, rasterised
+            in the grid's ``rasterisation`` convention. ``None`` means ``{"default": (SETTING2, "mask")}``
+            (the paper's convention).
         nusc: an already loaded ``NuScenes`` of this dataroot and version (it is not pickled).
 
     A sample is a dict: ``images`` uint8 (6, 3, H, W) RGB pixels 0..255 (the model normalises them on its

@@ -8,6 +8,7 @@ import logging
 from pathlib import Path
 
 from polarbev.atomic import atomic_write_text
+from polarbev.config import RASTERISATIONS
 from polarbev.data.versions import resolve_version
 from polarbev.training.arguments import add_data_arguments
 from polarbev.training.checkpoint import load_model
@@ -24,11 +25,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--output", default=None, help="JSON file for the scores (default: CHECKPOINT with suffix .eval.json)"
     )
+    parser.add_argument(
+        "--labels",
+        choices=RASTERISATIONS,
+        default="paper",
+        help="label rasterisation of every label set: paper (the authors' rounded corners filled by cv2.fillPoly, "
+        "as the paper's numbers) or exact (cells whose centre lies in the box) (default: %(default)s)",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
-def evaluate_checkpoint(args: argparse.Namespace) -> dict[str, dict[str, float]]:
-    """Scores of ``args.checkpoint`` on ``args.split`` for every label set it can be scored on.
+def evaluate_checkpoint(args: argparse.Namespace) -> dict[str, dict[str, float | str]]:
+    """Scores of ``args.checkpoint`` on ``args.split`` for every label set it can be scored on, with the
+    labels rasterised in the ``args.labels`` convention.
 
     ``args.version`` None means the one version folder ``args.dataroot`` holds.
     """
@@ -43,7 +52,7 @@ def evaluate_checkpoint(args: argparse.Namespace) -> dict[str, dict[str, float]]
     progress = context.is_main and not getattr(args, "no_progress", False)
     try:
         model = load_model(args.checkpoint, context.device)
-        label_sets = evaluation_label_sets(model.config)
+        label_sets = evaluation_label_sets(model.config, rasterisation=args.labels)
         nusc = NuScenes(version=version, dataroot=str(args.dataroot), verbose=progress)
         dataset = NuScenesBEV(
             args.dataroot, version, args.split, image=model.config.image, label_sets=label_sets, nusc=nusc
@@ -59,6 +68,7 @@ def evaluate_checkpoint(args: argparse.Namespace) -> dict[str, dict[str, float]]
             record = {
                 "checkpoint": str(args.checkpoint),
                 "split": args.split,
+                "labels": args.labels,
                 "samples": len(dataset),
                 "results": results,
             }

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import contextlib
 from collections.abc import Iterable, Mapping
+from dataclasses import replace
 
 import torch
 from tqdm.auto import tqdm
 
-from polarbev.config import SETTING1, SETTING2, BEVGridConfig, PolarBEVConfig, VisibilityMode
+from polarbev.config import SETTING1, SETTING2, BEVGridConfig, PolarBEVConfig, Rasterisation, VisibilityMode
 from polarbev.metrics import IoUMetric, PanopticMetric
 from polarbev.model import PolarBEV
 from polarbev.postprocess import predict_instances
@@ -19,18 +20,27 @@ PAPER_GRIDS = {"setting1": SETTING1, "setting2": SETTING2}
 VISIBILITY_NAMES = {"mask": "with masking", "keep": "without masking", "ignore": "invisible ignored"}
 
 
-def evaluation_label_sets(config: PolarBEVConfig, modes: Iterable[VisibilityMode] = ("mask", "keep")) -> LabelSets:
+def evaluation_label_sets(
+    config: PolarBEVConfig,
+    modes: Iterable[VisibilityMode] = ("mask", "keep"),
+    rasterisation: Rasterisation | None = None,
+) -> LabelSets:
     """Label sets ``"<grid>/<mode>"`` a model can be scored on: the paper's settings 1 and 2 where the
-    model's polar grid covers them, and the model's own grid when it is neither."""
+    model's polar grid covers them, and the model's own grid when it has the cells of neither; every
+    grid rasterises its labels in the ``rasterisation`` convention (None: the model grid's,
+    ``config.bev.rasterisation``)."""
+    labels = rasterisation or config.bev.rasterisation
     grids = {name: bev for name, bev in PAPER_GRIDS.items() if _covers(config, bev)}
-    if config.bev not in grids.values():
+    if not any(config.bev.same_cells(bev) for bev in grids.values()):
         grids = {"model": config.bev, **grids}
-    return {f"{name}/{mode}": (bev, mode) for name, bev in grids.items() for mode in modes}
+    return {
+        f"{name}/{mode}": (replace(bev, rasterisation=labels), mode) for name, bev in grids.items() for mode in modes
+    }
 
 
 def _covers(config: PolarBEVConfig, bev: BEVGridConfig) -> bool:
     if config.grid.kind == "rectangular":
-        return bev == config.bev
+        return bev.same_cells(config.bev)
     return bev.half_diagonal <= config.max_radius + 1e-6
 
 
@@ -63,12 +73,14 @@ def evaluate(
     device: torch.device,
     precision: str = "fp32",
     progress: bool = False,
-) -> dict[str, dict[str, float]]:
+) -> dict[str, dict[str, float | str]]:
     """Score ``model`` on every batch (collated samples whose ``targets`` hold each label set).
 
     Counters are pooled over the batches and, under ``torch.distributed``, over the ranks (every
     rank must call this). ``progress`` shows a progress bar over the batches (turn it on for one
-    rank only). Returns ``{label_set: {"iou", "pq", "sq", "rq", "tp", ...}}``.
+    rank only). Returns ``{label_set: {"iou", "pq", "sq", "rq", "pixels_tp", ..., "labels"}}``, the
+    scores as fractions and counts, and ``"labels"`` the label set's rasterisation convention
+    (``"paper"`` or ``"exact"``).
     """
     was_training = model.training
     model.eval()
@@ -91,7 +103,7 @@ def evaluate(
             panoptic[name].update(instances, target["instance"], target["segmentation"])
     model.train(was_training)
     results = {}
-    for name in label_sets:
+    for name, (bev, _) in label_sets.items():
         scores = iou[name].compute()
         panoptic_scores = panoptic[name].compute()
         results[name] = {
@@ -103,17 +115,20 @@ def evaluate(
             "instances_tp": panoptic_scores["tp"],
             "instances_fp": panoptic_scores["fp"],
             "instances_fn": panoptic_scores["fn"],
+            "labels": bev.rasterisation,
         }
     return results
 
 
-def format_results(results: Mapping[str, Mapping[str, float]]) -> str:
-    """A markdown table of the paper's rows: IoU per grid and visibility mode, PQ / SQ / RQ."""
-    lines = ["| grid | vehicles | IoU | PQ | SQ | RQ |", "|---|---|---|---|---|---|"]
+def format_results(results: Mapping[str, Mapping[str, float | str]]) -> str:
+    """A markdown table of the paper's rows: IoU per grid and visibility mode, PQ / SQ / RQ, and the
+    rasterisation convention of the labels (``"labels"`` of :func:`evaluate`; "unrecorded" for scores
+    from before it was recorded)."""
+    lines = ["| grid | vehicles | IoU | PQ | SQ | RQ | labels |", "|---|---|---|---|---|---|---|"]
     for name, scores in results.items():
         grid, mode = name.split("/")
         lines.append(
             f"| {grid} | {VISIBILITY_NAMES[mode]} | {100 * scores['iou']:.1f} | {100 * scores['pq']:.1f} "
-            f"| {100 * scores['sq']:.1f} | {100 * scores['rq']:.1f} |"
+            f"| {100 * scores['sq']:.1f} | {100 * scores['rq']:.1f} | {scores.get('labels', 'unrecorded')} |"
         )
     return "\n".join(lines)
