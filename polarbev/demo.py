@@ -262,12 +262,14 @@ def check_checkpoint(checkpoint: Path) -> None:
 class DemoResult:
     """What the demo produced: the figure, scores on the shown samples, inference speed.
 
+    ``labels`` is the rasterisation convention of the labels scored against (the model grid's);
     ``trained`` is the ``--train`` run (None when a checkpoint was loaded)."""
 
     figure: Path
     checkpoint: Path
     iou: float
     pq: float
+    labels: str
     fps: float
     device: str
     samples: int
@@ -360,6 +362,7 @@ def run_demo(
         checkpoint=checkpoint,
         iou=iou_metric.compute()["iou"],
         pq=panoptic.compute()["pq"],
+        labels=config.bev.rasterisation,
         fps=fps,
         device=str(device),
         samples=len(rows),
@@ -422,7 +425,7 @@ def run(args: argparse.Namespace) -> int:
         workers=args.workers,
     )
     print(
-        f"on {result.samples} val samples: vehicle IoU {result.iou:.3f}, PQ {result.pq:.3f}; "
+        f"on {result.samples} val samples ({result.labels} labels): vehicle IoU {result.iou:.3f}, PQ {result.pq:.3f}; "
         f"{result.fps:.1f} FPS (batch 1, {result.device}); checkpoint {result.checkpoint}"
     )
     trained = result.trained

@@ -27,7 +27,7 @@ pytestmark = pytest.mark.slow
 
 SPEC = DatasetSpec(scenes=2, samples_per_scene=2)
 SMALL = ["--scenes", "2", "--samples-per-scene", "2", "--device", "cpu", "--workers", "1"]
-SCORES = re.compile(r"on \d+ val samples: vehicle IoU [\d.]+, PQ [\d.]+")
+SCORES = re.compile(r"on \d+ val samples \(paper labels\): vehicle IoU [\d.]+, PQ [\d.]+")
 
 
 def demo_args(tmp_path, name="demo.png"):

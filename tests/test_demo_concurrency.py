@@ -18,7 +18,7 @@ from polarbev.filelock import file_lock
 pytestmark = pytest.mark.slow
 
 SPEC = DatasetSpec(scenes=2, samples_per_scene=2)
-SCORES = re.compile(r"on 2 val samples: vehicle IoU [\d.]+, PQ [\d.]+")
+SCORES = re.compile(r"on 2 val samples \(paper labels\): vehicle IoU [\d.]+, PQ [\d.]+")
 
 
 def assert_complete(dataroot):

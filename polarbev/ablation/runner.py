@@ -124,8 +124,8 @@ def complete_run(run: Run, folder: RunFolder, settings: AblationSettings, execut
     model = load_model(training["checkpoint"], device)
     params = parameter_count(model)
     say(
-        f"{tag}: evaluating: final validation on {scores['label_set']}: IoU {100 * scores['iou']:.2f}, "
-        f"PQ {100 * scores['pq']:.2f}; {params / 1e6:.3f} M parameters"
+        f"{tag}: evaluating: final validation on {scores['label_set']} ({scores['labels']} labels): "
+        f"IoU {100 * scores['iou']:.2f}, PQ {100 * scores['pq']:.2f}; {params / 1e6:.3f} M parameters"
     )
     say(f"{tag}: timing at batch 1 on {device}")
     timing = frame_rate(model, device)
