@@ -183,7 +183,18 @@ def test_resume_takes_the_encoder_weights_from_the_checkpoint_and_names_a_contra
         config_from_args(train_args(*base, "--pretrained-encoder", "imagenet"))
 
 
-def test_train_warns_once_of_a_random_encoder_and_fetches_imagenet_before_the_data_loads(
+def test_a_random_encoder_warns_once_what_it_costs(caplog: pytest.LogCaptureFixture) -> None:
+    with caplog.at_level(logging.WARNING):
+        ImageEncoder(32, None, B0)
+    assert [record.getMessage() for record in caplog.records] == [pretrained.RANDOM_INIT_WARNING]
+    assert "--pretrained-encoder imagenet" in pretrained.RANDOM_INIT_WARNING
+    caplog.clear()
+    with caplog.at_level(logging.WARNING):
+        ImageEncoder(32, None, B0, weights_from_checkpoint=True)
+    assert caplog.records == []
+
+
+def test_train_fetches_imagenet_before_the_data_loads(
     hub: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
 ) -> None:
     import polarbev.training.loop
@@ -194,11 +205,6 @@ def test_train_warns_once_of_a_random_encoder_and_fetches_imagenet_before_the_da
     )
     base = ["train", "--dataroot", str(fake_dataroot(tmp_path / "data")), "--output-dir", str(tmp_path / "out")]
     base += ["--preset", "tiny", "--device", "cpu"]
-    with caplog.at_level(logging.WARNING):
-        assert cli.main(base) == 0
-    assert [record.getMessage() for record in caplog.records] == [pretrained.RANDOM_INIT_WARNING]
-    assert "--pretrained-encoder imagenet" in pretrained.RANDOM_INIT_WARNING
-    caplog.clear()
     cache_b0_weights(hub)
     with caplog.at_level(logging.WARNING):
         assert cli.main([*base, "--pretrained-encoder", "imagenet"]) == 0

@@ -10,7 +10,7 @@ import torch.nn.functional as F
 from efficientnet_pytorch import EfficientNet
 from torch import nn
 
-from polarbev.model.pretrained import IMAGENET, imagenet_weights
+from polarbev.model.pretrained import IMAGENET, RANDOM_INIT_WARNING, imagenet_weights
 
 LOGGER = logging.getLogger(__name__)
 
@@ -106,7 +106,7 @@ class ImageEncoder(nn.Module):
         elif pretrained is not None:
             self.load_backbone(imagenet_weights(name) if pretrained == IMAGENET else pretrained)
         else:
-            LOGGER.warning("no pretrained encoder weights given: the EfficientNet backbone starts from random init")
+            LOGGER.warning(RANDOM_INIT_WARNING)
 
     def load_backbone(self, path: str | Path) -> None:
         """Load ImageNet weights of the full EfficientNet (its own key names) from a local file.

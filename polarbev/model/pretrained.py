@@ -21,10 +21,11 @@ IMAGENET = "imagenet"
 """The ``ModelConfig.pretrained_encoder`` (and ``--pretrained-encoder``) value that names the published weights."""
 
 RANDOM_INIT_WARNING = (
-    "the encoder starts from random weights: the paper's numbers start from ImageNet weights "
-    f"(--pretrained-encoder {IMAGENET}); from random init expect lower IoU and slower convergence"
+    "no pretrained encoder weights given: the EfficientNet backbone starts from random init, while the paper's "
+    f"numbers start from ImageNet weights (--pretrained-encoder {IMAGENET}); from random init expect lower IoU "
+    "and slower convergence"
 )
-"""What a training run started without ImageNet weights logs once."""
+"""What an encoder built without ImageNet weights (and not for a checkpoint's weights) logs once."""
 
 
 class WeightsUnavailableError(OSError):
@@ -104,14 +105,11 @@ def check_encoder_file(value: str) -> None:
         raise FileNotFoundError(f"--pretrained-encoder: no such file {value} (expected an EfficientNet state dict)")
 
 
-def prepare_encoder_start(pretrained: str | None, name: str, *, warn: bool = True) -> None:
+def prepare_encoder_start(pretrained: str | None, name: str) -> None:
     """Before a new training run whose encoder ``name`` starts from ``pretrained``: fetch the published
-    weights now for ``imagenet`` (a failed download fails before the data loads), check a local file is
-    there, or (``warn``) log :data:`RANDOM_INIT_WARNING` for random init."""
-    if pretrained is None:
-        if warn:
-            LOGGER.warning(RANDOM_INIT_WARNING)
-    elif pretrained == IMAGENET:
+    weights now for ``imagenet`` (a failed download fails before the data loads) or check that a local
+    file is there; nothing for random init (the encoder warns when it is built)."""
+    if pretrained == IMAGENET:
         imagenet_weights(name)
     else:
         check_encoder_file(pretrained)

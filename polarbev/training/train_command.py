@@ -275,7 +275,7 @@ def run(args: argparse.Namespace) -> int:
     main_rank = os.environ.get("RANK", "0") == "0"
     if not args.resume:
         model = build_model_config(cfg).model
-        prepare_encoder_start(model.pretrained_encoder, model.encoder_name, warn=main_rank)
+        prepare_encoder_start(model.pretrained_encoder, model.encoder_name)
     if main_rank and args.global_batch is None and not args.resume and cfg.global_batch is None:
         per_pass = cfg.batch_size * int(os.environ.get("WORLD_SIZE", "1"))
         print(
