@@ -231,3 +231,8 @@ def test_ablate_option_accepts_imagenet(tmp_path: Path) -> None:
     assert base_config("tiny", None) == preset("tiny")
     with pytest.raises(FileNotFoundError, match="--pretrained-encoder: no such file"):
         base_config("tiny", str(tmp_path / "missing.pth"))
+
+
+def test_a_random_start_needs_no_preparation(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(pretrained, "imagenet_weights", lambda name: pytest.fail("no download for random init"))
+    pretrained.prepare_encoder_start(None, B0)

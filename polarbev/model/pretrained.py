@@ -111,5 +111,5 @@ def prepare_encoder_start(pretrained: str | None, name: str) -> None:
     file is there; nothing for random init (the encoder warns when it is built)."""
     if pretrained == IMAGENET:
         imagenet_weights(name)
-    else:
+    elif pretrained is not None:
         check_encoder_file(pretrained)
