@@ -184,12 +184,13 @@ def test_resume_takes_the_encoder_weights_from_the_checkpoint_and_names_a_contra
 
 
 def test_a_random_encoder_warns_once_what_it_costs(caplog: pytest.LogCaptureFixture) -> None:
-    with caplog.at_level(logging.WARNING):
+    # the logger's own level too: `polarbev params` quiets it in the same process
+    with caplog.at_level(logging.WARNING, logger="polarbev.model.image_encoder"):
         ImageEncoder(32, None, B0)
     assert [record.getMessage() for record in caplog.records] == [pretrained.RANDOM_INIT_WARNING]
     assert "--pretrained-encoder imagenet" in pretrained.RANDOM_INIT_WARNING
     caplog.clear()
-    with caplog.at_level(logging.WARNING):
+    with caplog.at_level(logging.WARNING, logger="polarbev.model.image_encoder"):
         ImageEncoder(32, None, B0, weights_from_checkpoint=True)
     assert caplog.records == []
 
