@@ -11,6 +11,7 @@ import torch.nn.functional as F
 from polarbev import PolarBEV
 from polarbev import config as cfg
 from polarbev.geometry import ring_rig_lidar2img
+from polarbev.model.pretrained import RANDOM_INIT_WARNING
 from polarbev.model.ring_layers import ring_resize
 from polarbev.model.summary import format_breakdown, parameter_breakdown
 from polarbev.model.validation import check_inputs
@@ -190,9 +191,7 @@ def test_missing_pretrained_path_and_random_init_warning(tmp_path, caplog):
         PolarBEV(cfg.with_model(cfg.tiny(), pretrained_encoder=str(corrupt)))
     with caplog.at_level(logging.WARNING, logger="polarbev"):
         PolarBEV(cfg.tiny())
-    assert [r.message for r in caplog.records].count(
-        "no pretrained encoder weights given: the EfficientNet backbone starts from random init"
-    ) == 1
+    assert [r.message for r in caplog.records].count(RANDOM_INIT_WARNING) == 1
 
 
 def test_a_cast_of_the_whole_model_keeps_the_geometry_float32():
