@@ -45,7 +45,7 @@ BN_MOMENTUM = 0.1
 def set_bn_momentum(module: nn.Module, momentum: float) -> None:
     """Set the running-statistics momentum of every BatchNorm in ``module``."""
     for layer in module.modules():
-        if isinstance(layer, nn.modules.batchnorm._BatchNorm):
+        if isinstance(layer, nn.BatchNorm2d):
             layer.momentum = momentum
 
 
