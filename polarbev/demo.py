@@ -13,7 +13,8 @@
    instead trains the ``tiny`` preset from scratch on the train split for a fixed ``--steps``
    (600 by default; minutes on a CPU, about one on a GPU) with :func:`polarbev.training.train`,
    in a run folder of its own (``demo-runs/<settings>/<time>-<pid>``), and says when the
-   result is undertrained.
+   result is undertrained; its training step runs through ``torch.compile`` on CUDA devices, not on
+   the CPU, unless ``--compile/--no-compile`` says otherwise.
 4. Val samples spread over the split are predicted and drawn in the layout of the paper's
    qualitative figures (:func:`polarbev.viz.qualitative_figure`); IoU and PQ on those samples and
    the inference frames per second (batch 1, six cameras a frame) are printed.
@@ -31,7 +32,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 
@@ -40,6 +41,9 @@ from polarbev.benchmark.timing import synchronize
 from polarbev.inference import optimize
 from polarbev.metrics import IoUMetric, PanopticMetric
 from polarbev.postprocess import predict_instances
+
+if TYPE_CHECKING:
+    from polarbev.training import TrainConfig
 
 VERSION = "v1.0-mini"
 LABEL_SET = "demo"
@@ -183,16 +187,15 @@ class TrainedModel:
         return self.steps < UNDERTRAINED_STEPS or self.val_iou is None or self.val_iou < UNDERTRAINED_IOU
 
 
-def train_demo_model(dataroot: Path, runs_dir: Path, device: torch.device, steps: int) -> TrainedModel:
-    """Train the tiny preset from scratch on the train split for exactly ``steps`` steps of two samples,
-    in a new run folder under ``runs_dir``; prints a warning when the model comes out undertrained."""
-    from polarbev.training import TrainConfig, train
+def demo_train_config(
+    dataroot: Path, run_dir: Path, device: torch.device, steps: int, compile: bool | None = None
+) -> TrainConfig:
+    """The TrainConfig of ``--train``: the tiny preset from scratch on the train split for ``steps``
+    steps of two samples in ``run_dir``, validated and saved once at the end; ``compile`` as
+    ``TrainConfig.compile`` (None: compiled on CUDA devices, not on the CPU)."""
+    from polarbev.training import TrainConfig
 
-    if steps < 1:
-        raise ValueError(f"steps must be >= 1, got {steps}")
-    run_dir = new_run_dir(runs_dir)
-    print(f"training the tiny preset for {steps} steps on {device} in {run_dir}")
-    cfg = TrainConfig(
+    return TrainConfig(
         dataroot=str(dataroot),
         output_dir=str(run_dir),
         version=VERSION,
@@ -208,9 +211,23 @@ def train_demo_model(dataroot: Path, runs_dir: Path, device: torch.device, steps
         max_minutes=None,
         max_val_samples=2,
         device=str(device),
+        compile=compile,
         progress=True,
     )
-    result = train(cfg)
+
+
+def train_demo_model(
+    dataroot: Path, runs_dir: Path, device: torch.device, steps: int, compile: bool | None = None
+) -> TrainedModel:
+    """Train the tiny preset (:func:`demo_train_config`) for exactly ``steps`` steps in a new run folder
+    under ``runs_dir``; prints a warning when the model comes out undertrained."""
+    from polarbev.training import train
+
+    if steps < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}")
+    run_dir = new_run_dir(runs_dir)
+    print(f"training the tiny preset for {steps} steps on {device} in {run_dir}")
+    result = train(demo_train_config(dataroot, run_dir, device, steps, compile))
     trained = TrainedModel(Path(result["checkpoint"]), run_dir, result["step"], validation_iou(result["validation"]))
     score = "n/a" if trained.val_iou is None else f"{trained.val_iou:.3f}"
     print(f"trained {trained.steps} steps in {result['elapsed_s']:.0f} s, val IoU {score}; curves: {result['plot']}")
@@ -287,6 +304,7 @@ def run_demo(
     num_samples: int = 2,
     device_name: str = "auto",
     workers: int | None = None,
+    compile: bool | None = None,
 ) -> DemoResult:
     """Build or reuse the dataset, get a model, predict ``num_samples`` val samples, draw and score them.
 
@@ -300,6 +318,8 @@ def run_demo(
         num_samples: val samples to show and score.
         device_name: ``auto`` (CUDA when available), ``cpu``, ``cuda``, ``cuda:1``, ...
         workers: dataset rendering processes (default: the CPUs this process may use).
+        compile: with ``train``, run the training step through ``torch.compile``; None: on CUDA
+            devices, not on the CPU.
 
     Raises:
         MissingCheckpointError: ``checkpoint`` is not there (without ``train``).
@@ -317,7 +337,7 @@ def run_demo(
     dataroot = ensure_dataset(root, spec, workers or runtime.available_cpus())
     trained = None
     if train:
-        trained = train_demo_model(dataroot, root / "demo-runs" / spec.key, device, steps)
+        trained = train_demo_model(dataroot, root / "demo-runs" / spec.key, device, steps, compile)
         checkpoint = trained.checkpoint
     else:
         print(f"loading {'the shipped checkpoint ' if checkpoint == SHIPPED_CHECKPOINT else ''}{checkpoint}")
@@ -390,6 +410,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"training steps of two samples with --train (default: {DEFAULT_STEPS}; fewer than "
         f"{UNDERTRAINED_STEPS} leave the model undertrained)",
     )
+    parser.add_argument(
+        "--compile",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="with --train, run the training step through torch.compile (default: on CUDA devices, off on the CPU)",
+    )
     parser.add_argument("--cache-dir", help="cache root (default: $POLARBEV_CACHE or ~/.cache/polarbev)")
     parser.add_argument("--samples", type=int, default=2, help="val samples to show and score (default: %(default)s)")
     parser.add_argument(
@@ -411,6 +437,8 @@ def run(args: argparse.Namespace) -> int:
         raise SystemExit("--scenes must be >= 2 (one train and one val scene)")
     if args.steps is not None and not args.train:
         raise SystemExit("--steps needs --train (without it the shipped checkpoint is used)")
+    if args.compile is not None and not args.train:
+        raise SystemExit("--compile/--no-compile needs --train (without it nothing is trained)")
     if args.steps is not None and args.steps < 1:
         raise SystemExit(f"--steps must be >= 1, got {args.steps}")
     result = run_demo(
@@ -423,6 +451,7 @@ def run(args: argparse.Namespace) -> int:
         num_samples=args.samples,
         device_name=args.device,
         workers=args.workers,
+        compile=args.compile,
     )
     print(
         f"on {result.samples} val samples ({result.labels} labels): vehicle IoU {result.iou:.3f}, PQ {result.pq:.3f}; "

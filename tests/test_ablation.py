@@ -14,9 +14,9 @@ import pytest
 
 from polarbev import cli
 from polarbev.ablation import TABLES, plan_runs, row_names, section_overrides, select_tables
-from polarbev.ablation.command import base_config
+from polarbev.ablation.command import base_config, command_line
 from polarbev.ablation.report import header_markdown, table_markdown, table_record
-from polarbev.ablation.runner import stale_folders
+from polarbev.ablation.runner import Execution, stale_folders, train_config, training_record
 from polarbev.ablation.store import AblationSettings, RunFolder, find_folders
 from polarbev.config import ABLATION_VARIANTS, PRESETS, ablation_base, ablation_config, preset
 from polarbev.losses import PolarBEVLoss
@@ -163,6 +163,33 @@ def test_command_line_mistakes_are_one_line_errors(
     assert len(err.splitlines()) == 1 and err.startswith("polarbev ablate: error: ") and message in err
 
 
+@pytest.mark.parametrize(("flag", "compile"), [([], None), (["--compile"], True), (["--no-compile"], False)])
+def test_compile_reaches_every_rows_train_config_but_not_its_settings(
+    flag: list[str], compile: bool | None, tmp_path: Path
+) -> None:
+    args = cli.build_parser("ablate").parse_args(["ablate", "grid", "--dataroot", "/data", "--output", "out", *flag])
+    assert args.compile is compile
+    words = command_line(args, SETTINGS).split()
+    assert [word for word in words if word.endswith("compile")] == flag
+    execution = Execution("tiny", "cpu", 0, False, False, args.compile)
+    for run in plan_runs(["polar", "T1"], preset("tiny")):
+        cfg = train_config(run, RunFolder(tmp_path / run.name), SETTINGS, execution, 0.0)
+        assert cfg.compile is compile and cfg.preset == "tiny" and cfg.steps == SETTINGS.steps
+    assert "compile" not in SETTINGS.for_run(preset("tiny"))
+
+
+def test_the_training_record_keeps_the_peak_memory_per_sample() -> None:
+    training = {"step": 2, "stopped": "finished", "elapsed_s": 60.0, "peak_memory_per_sample_mib": 812.5}
+    assert training_record(training, 1.5, True) == {
+        "step": 2,
+        "stopped": "finished",
+        "minutes": 1.5,
+        "compiled": True,
+        "peak_memory_per_sample_mib": 812.5,
+    }
+    assert training_record({**training, "peak_memory_per_sample_mib": None}, 1.5, False)["compiled"] is False
+
+
 # -- the report ------------------------------------------------------------------------------
 
 CONTEXT = {
@@ -175,10 +202,17 @@ CONTEXT = {
 
 
 def fake_result(
-    run: str, iou: float, params: int, fps: float, engine_error: str | None = None, environment: dict | None = None
+    run: str,
+    iou: float,
+    params: int,
+    fps: float,
+    engine_error: str | None = None,
+    environment: dict | None = None,
+    memory: float | None = 512.4,
+    compiled: bool = True,
 ) -> dict:
     """The part of a run's ``result.json`` that the report reads (``environment`` defaults to the
-    report's own, with another date)."""
+    report's own, with another date; ``memory``: the training's peak MiB per sample)."""
     variant = "eager bf16 kernels" if engine_error else "engine bf16"
     return {
         "folder": f"runs/{run}",
@@ -199,7 +233,13 @@ def fake_result(
             "cuda_graph": not engine_error,
             "engine_error": engine_error,
         },
-        "training": {"step": 2, "stopped": "finished", "minutes": 1.0},
+        "training": {
+            "step": 2,
+            "stopped": "finished",
+            "minutes": 1.0,
+            "compiled": compiled,
+            "peak_memory_per_sample_mib": memory,
+        },
         "environment": environment or {"date_utc": "2026-01-01 00:00", **CONTEXT["environment"]},
     }
 
@@ -209,16 +249,19 @@ def test_the_report_has_the_papers_layout() -> None:
     results = {
         "T1": fake_result("T1", 0.4124, 7_312_345, 26.54),
         "T2": fake_result("T2", 0.4201, 7_401_000, 24.0, engine_error="RuntimeError: no graph"),
-        "T6": fake_result("T6", 0.43, 7_800_000, 17.26),
+        "T6": fake_result("T6", 0.43, 7_800_000, 17.26, memory=1023.6, compiled=False),
     }
     record = table_record(TABLES["iterations"], runs, results, CONTEXT)
     text = table_markdown(record)
     lines = text.splitlines()
     assert lines[0] == "## Height iterations T (`iterations`)"
-    assert lines[2] == "| row | IoU | PQ | params (M) | FPS | paper |"
-    assert lines[4] == "| T = 1 (`T1`) | 41.24 | 20.62 | 7.31 | 26.5 | 7.3 M, 27 FPS |"
-    assert lines[6] == "| T = 3 (`T3`) | — | — | — | — | 7.5 M, 22 FPS |"  # not run yet
-    assert lines[7] == "| T = 6 (`T6`) | 43.00 | 21.50 | 7.80 | 17.3 | 7.8 M, 17 FPS |"
+    assert lines[2] == "| row | IoU | PQ | params (M) | FPS | train MiB/sample | paper |"
+    assert lines[4] == "| T = 1 (`T1`) | 41.24 | 20.62 | 7.31 | 26.5 | 512 | 7.3 M, 27 FPS |"
+    assert lines[6] == "| T = 3 (`T3`) | — | — | — | — | — | 7.5 M, 22 FPS |"  # not run yet
+    assert lines[7] == "| T = 6 (`T6`) | 43.00 | 21.50 | 7.80 | 17.3 | 1024 | 7.8 M, 17 FPS |"
+    assert record["rows"][0]["train_mib_per_sample"] == 512.4 and "train_mib_per_sample" not in record["rows"][2]
+    assert "- Training step of `T1`, `T2`: through torch.compile." in lines
+    assert "- Training step of `T6`: eagerly." in lines and "n/a" not in text
     assert "label set setting2/mask" in text and "- —: the row's run has not finished yet." in text
     assert "labels rasterised in the paper convention" in text and record["rows"][0]["labels"] == "paper"
     assert "FPS of `T1`, `T6`: batch 1, random inputs, 6 cameras, engine bf16 on cuda:0 (H100), CUDA graph." in text
@@ -227,12 +270,20 @@ def test_the_report_has_the_papers_layout() -> None:
     assert "environment" not in text  # every row ran where the header says
     json.dumps(record)  # JSON-ready
 
+    old = fake_result("T3", 0.42, 7_500_000, 22.0)  # a result.json from before rows recorded memory and compile
+    old["training"] = {"step": 2, "stopped": "finished", "minutes": 1.0}
     resumed = {
-        "T1": fake_result("T1", 0.41, 7_312_345, 26.5),
-        "T3": {**fake_result("T3", 0.42, 7_500_000, 22.0), "environment": None},
+        "T1": fake_result("T1", 0.41, 7_312_345, 26.5, memory=None),  # trained on the CPU
+        "T3": {**old, "environment": None},
         "T6": fake_result("T6", 0.43, 7_800_000, 17.3, environment={"device": "cuda:0", "torch": "2.11"}),
     }
-    notes = table_markdown(table_record(TABLES["iterations"], runs, resumed, CONTEXT))
+    record = table_record(TABLES["iterations"], runs, resumed, CONTEXT)
+    assert [entry.get("train_mib_per_sample", "pending") for entry in record["rows"]] == [None, "pending", None, 512.4]
+    notes = table_markdown(record)
+    assert "| T = 1 (`T1`) | 41.00 | 20.50 | 7.31 | 26.5 | n/a | 7.3 M, 27 FPS |" in notes
+    assert "| T = 3 (`T3`) | 42.00 | 21.00 | 7.50 | 22.0 | n/a | 7.5 M, 22 FPS |" in notes
+    assert "- Training step of `T3`: not recorded." in notes
+    assert "- n/a: memory not measured (trained off CUDA, or a result.json from before rows recorded it)." in notes
     assert [line for line in notes.splitlines() if "environment" in line] == [  # none for T1, the header's
         "- `T3`: environment not recorded (a result.json from before rows recorded it).",
         "- `T6`: trained and timed in another environment than the header's: device cuda:0, torch 2.11.",
@@ -241,12 +292,15 @@ def test_the_report_has_the_papers_layout() -> None:
     transform = table_markdown(
         table_record(TABLES["transform"], plan_runs(["polar", "depth"], ablation_base()), {}, CONTEXT)
     )
-    assert "| height-based (`polar`) | — | — | — | — | IoU 40.83, 22 FPS |" in transform
-    assert "| depth-based (Lift-Splat) (`depth`) | — | — | — | — | IoU 39.81, 8 FPS |" in transform
+    assert "| height-based (`polar`) | — | — | — | — | — | IoU 40.83, 22 FPS |" in transform
+    assert "| depth-based (Lift-Splat) (`depth`) | — | — | — | — | — | IoU 39.81, 8 FPS |" in transform
+    assert "Training step" not in transform and "n/a" not in transform
     header = header_markdown(CONTEXT)
     assert "`polarbev ablate iterations --steps 2`" in header and "version v1.0-mini" in header
     assert "Budget of every row: 2 steps" in header and "its own training run" in header
     assert "Environment of this command (each row's, unless its table's notes name another): device cuda:0" in header
+    assert "train MiB/sample: the peak CUDA memory allocated during the row's training (weights, optimiser" in header
+    assert "divided by the 2 samples per forward pass." in header
 
 
 # -- end to end ------------------------------------------------------------------------------
@@ -265,7 +319,9 @@ def test_ablate_writes_the_table_then_skips_finished_rows_and_refuses_a_changed_
         assert all(math.isfinite(row[key]) for key in ("iou", "pq", "params_m", "fps")), row
         assert row["label_set"] == "model/mask" and row["timing"]["variant"] == "engine fp32"
         assert row["training"]["step"] == 2 and row["environment"]["device"] == "cpu"
+        assert row["train_mib_per_sample"] is None and row["training"]["compiled"] is False  # the CPU's defaults
     markdown = (output / "grid.md").read_text()
+    assert markdown.count(" | n/a | ") == 2 and "- n/a: memory not measured (trained off CUDA" in markdown
     assert "another environment" not in markdown and "not recorded" not in markdown
     assert "| polar 64x24 (`polar`) |" in markdown and "--base tiny --steps 2" in markdown
     results = [output / "runs" / name / "result.json" for name in ("polar", "rectangular")]
@@ -318,7 +374,7 @@ def test_an_interrupted_run_resumes_and_rows_of_one_configuration_share_it(
         "iterations.md",
     }
     combined = (output / "all.md").read_text()
-    assert combined.count("| row | IoU | PQ | params (M) | FPS | paper |") == 4
+    assert combined.count("| row | IoU | PQ | params (M) | FPS | train MiB/sample | paper |") == 4
 
 
 def test_every_row_starts_from_the_given_encoder_weights(tmp_path: Path) -> None:

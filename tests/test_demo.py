@@ -6,22 +6,24 @@ import re
 import matplotlib.image as mpimg
 import numpy as np
 import pytest
+import torch
 
 import polarbev.demo
 import polarbev.training
-from polarbev.cli import main
+from polarbev.cli import build_parser, main
 from polarbev.demo import (
     COMPLETE_MARKER,
     SHIPPED_CHECKPOINT,
     DatasetSpec,
     MissingCheckpointError,
     cache_root,
+    demo_train_config,
     new_run_dir,
     run_demo,
     spread_indices,
     undertrained_message,
 )
-from polarbev.training import load_checkpoint
+from polarbev.training import load_checkpoint, train
 
 pytestmark = pytest.mark.slow
 
@@ -103,14 +105,32 @@ def test_steps_needs_train_and_train_excludes_checkpoint(tmp_path, capsys):
     assert "not allowed with argument" in capsys.readouterr().err
 
 
-def test_train_runs_the_given_steps_in_a_run_folder_of_its_own(tmp_path, capsys):
-    for steps in (2, 1):
-        assert main([*demo_args(tmp_path, f"train{steps}.png"), "--train", "--steps", str(steps)]) == 0
+@pytest.mark.parametrize(("flag", "compile"), [([], None), (["--compile"], True), (["--no-compile"], False)])
+def test_compile_reaches_the_train_config_and_needs_train(flag, compile, tmp_path, capsys):
+    args = build_parser("demo").parse_args(["demo", "--train", *flag])
+    assert args.compile is compile
+    cfg = demo_train_config(tmp_path / "data", tmp_path / "run", torch.device("cpu"), 7, args.compile)
+    assert cfg.compile is compile and cfg.preset == "tiny" and cfg.steps == 7 and cfg.device == "cpu"
+    if flag:
+        assert "--compile/--no-compile needs --train" in error_of([*demo_args(tmp_path), *flag], capsys)
+
+
+def test_train_runs_the_given_steps_in_a_run_folder_of_its_own(tmp_path, capsys, monkeypatch):
+    compiles = []
+
+    def recording_train(cfg):
+        compiles.append(cfg.compile)
+        return train(cfg)
+
+    monkeypatch.setattr(polarbev.training, "train", recording_train)
+    for steps, flag in ((2, ["--no-compile"]), (1, [])):
+        assert main([*demo_args(tmp_path, f"train{steps}.png"), "--train", "--steps", str(steps), *flag]) == 0
         printed = capsys.readouterr().out
         assert f"the model is undertrained ({steps} steps, val IoU " in printed
         assert "--steps 600 or drop --train to use the shipped checkpoint" in printed
         assert "vehicle IoU" in printed and (tmp_path / f"train{steps}.png").is_file()
     runs = sorted((tmp_path / "cache" / "demo-runs" / SPEC.key).iterdir())
+    assert compiles == [False, None], "--no-compile, then the device's default, reach train()"
     assert len(runs) == 2, "two --train runs write two run folders"
     assert sorted(load_checkpoint(run / "last.pt")["step"] for run in runs) == [1, 2]
     for run in runs:

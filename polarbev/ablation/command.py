@@ -3,8 +3,10 @@
 Every row trains from scratch under the same budget (``--steps`` and/or ``--minutes``) in its run
 folder ``OUTPUT/runs/<row>/`` (rows with equal configurations share one run), then its final
 validation gives IoU and PQ, its checkpoint the parameter count and, through the inference engine at
-batch 1, the frame rate. ``OUTPUT/<table>.md`` and ``.json`` are rewritten after every run. A second
-invocation skips the finished runs and resumes an interrupted one from its checkpoint.
+batch 1, the frame rate, and its training the peak CUDA memory per sample. ``OUTPUT/<table>.md`` and
+``.json`` are rewritten after every run. A second invocation skips the finished runs and resumes an
+interrupted one from its checkpoint. ``--compile/--no-compile`` chooses how the training step runs
+(not a setting of the rows: a change does not make finished runs stale).
 """
 
 from __future__ import annotations
@@ -97,6 +99,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="DataLoader worker processes; 0 loads in the main process (default: %(default)s)",
     )
     parser.add_argument(
+        "--compile",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="run the training step through torch.compile (default: on CUDA devices, off on the CPU)",
+    )
+    parser.add_argument(
         "--max-val-samples", type=int, default=None, help="validate on the first N val samples only (default: all)"
     )
     parser.add_argument(
@@ -108,7 +116,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def command_line(args: argparse.Namespace, settings: AblationSettings) -> str:
-    """The command that reproduces this invocation, every setting written out."""
+    """The command that reproduces this invocation, every setting written out (``--compile`` or
+    ``--no-compile`` only when given)."""
     words = ["polarbev", "ablate", args.table, "--dataroot", settings.dataroot, "--version", settings.version]
     words += ["--output", args.output, "--base", args.base, "--steps", str(settings.steps)]
     if args.pretrained_encoder:
@@ -121,6 +130,8 @@ def command_line(args: argparse.Namespace, settings: AblationSettings) -> str:
     words += ["--precision", settings.precision, "--seed", str(settings.seed), "--device", args.device]
     if settings.max_val_samples is not None:
         words += ["--max-val-samples", str(settings.max_val_samples)]
+    if args.compile is not None:
+        words.append("--compile" if args.compile else "--no-compile")
     return shlex.join(words)
 
 
@@ -206,7 +217,7 @@ def run(args: argparse.Namespace) -> int:
     def report(results: Results) -> None:
         write_reports(output, args.table, records(results), context)
 
-    execution = Execution(args.base, args.device, args.workers, not args.no_progress, args.retrain)
+    execution = Execution(args.base, args.device, args.workers, not args.no_progress, args.retrain, args.compile)
     with contextlib.ExitStack() as stack:
         try:
             stack.enter_context(file_lock(output / LOCK_NAME, wait=False))

@@ -1,4 +1,5 @@
-"""The ablation tables as JSON and Markdown, in the paper's layout: row | IoU | PQ | params (M) | FPS | paper."""
+"""The ablation tables as JSON and Markdown, in the paper's layout and the training's memory:
+row | IoU | PQ | params (M) | FPS | train MiB/sample | paper."""
 
 from __future__ import annotations
 
@@ -13,6 +14,11 @@ from polarbev.atomic import atomic_write_text
 
 PENDING = "—"
 """A measured cell of a row whose run has not finished yet."""
+NOT_MEASURED = "n/a"
+"""A cell of a finished row whose run did not measure that value (``train MiB/sample`` off CUDA, or in a
+``result.json`` from before rows recorded it)."""
+COMPILED = {True: "through torch.compile", False: "eagerly", None: "not recorded"}
+"""How a row's training step ran, by the ``compiled`` of its ``training`` record (None: not recorded)."""
 PAPER_UNITS = {"iou": "IoU {:g}", "pq": "PQ {:g}", "params_m": "{:g} M", "fps": "{:g} FPS"}
 """How the paper column writes each reported value."""
 
@@ -21,8 +27,10 @@ def table_record(table: Table, runs: list[Run], results: Results, context: dict[
     """The JSON document of ``table``: ``context`` (command, dataset, budget, environment) and a row per
     table row with its label, its run, and, once the run finished, IoU and PQ in percent on the run's
     ``label_set`` in the label convention ``labels`` (None when unrecorded), ``params_m`` (millions),
-    ``fps``, how it was timed and trained, and the ``environment`` it ran in (None for a ``result.json``
-    from before rows recorded one); ``paper`` holds the paper's reported values (same units) where known,
+    ``fps``, ``train_mib_per_sample`` (the peak CUDA memory of its training per sample of a forward
+    pass, MiB; None off CUDA or for a ``result.json`` from before rows recorded it), how it was timed
+    and trained, and the ``environment`` it ran in (None for a ``result.json`` from before rows
+    recorded one); ``paper`` holds the paper's reported values (same units) where known,
     ``shared_with`` the other rows of the same run."""
     run_of = {row: run for run in runs for row in run.rows}
     rows = []
@@ -46,6 +54,7 @@ def table_record(table: Table, runs: list[Run], results: Results, context: dict[
                 "pq": 100 * validation["pq"],
                 "params_m": result["params"] / 1e6,
                 "fps": result["timing"]["fps"],
+                "train_mib_per_sample": result["training"].get("peak_memory_per_sample_mib"),
                 "timing": result["timing"],
                 "training": result["training"],
                 "environment": result.get("environment"),
@@ -55,7 +64,11 @@ def table_record(table: Table, runs: list[Run], results: Results, context: dict[
 
 
 def _cell(entry: dict[str, Any], key: str, digits: int) -> str:
-    return f"{entry[key]:.{digits}f}" if key in entry else PENDING
+    """``entry[key]`` with ``digits`` decimals; :data:`PENDING` before the run finished, :data:`NOT_MEASURED`
+    when it did not measure the value."""
+    if key not in entry:
+        return PENDING
+    return NOT_MEASURED if entry[key] is None else f"{entry[key]:.{digits}f}"
 
 
 def _paper_cell(paper: dict[str, float]) -> str:
@@ -97,9 +110,24 @@ def _environment_notes(record: dict[str, Any]) -> list[str]:
     return notes
 
 
+def _memory_notes(rows: list[dict[str, Any]]) -> list[str]:
+    """How the finished ``rows``' training steps ran (compiled or eager: it changes their memory), and
+    what :data:`NOT_MEASURED` means when a row's memory is missing."""
+    finished = [entry for entry in rows if "train_mib_per_sample" in entry]
+    ways: dict[str, list[str]] = {}
+    for entry in finished:
+        ways.setdefault(COMPILED[entry["training"].get("compiled")], []).append(f"`{entry['row']}`")
+    notes = [f"Training step of {', '.join(names)}: {way}." for way, names in ways.items()]
+    if any(entry["train_mib_per_sample"] is None for entry in finished):
+        notes.append(
+            f"{NOT_MEASURED}: memory not measured (trained off CUDA, or a result.json from before rows recorded it)."
+        )
+    return notes
+
+
 def _notes(record: dict[str, Any]) -> list[str]:
-    """The notes under a table: the table's own, the label set, how FPS was timed, the rows' environments
-    where they differ from the header's, shared runs, pending rows."""
+    """The notes under a table: the table's own, the label set, how FPS was timed, how the training
+    steps ran, the rows' environments where they differ from the header's, shared runs, pending rows."""
     rows = record["rows"]
     notes = [record["note"]] if record["note"] else []
     label_sets = sorted({entry["label_set"] for entry in rows if "label_set" in entry})
@@ -115,6 +143,7 @@ def _notes(record: dict[str, Any]) -> list[str]:
         if "timing" in entry:
             timings.setdefault(_timing_text(entry["timing"]), []).append(f"`{entry['row']}`")
     notes += [f"FPS of {', '.join(names)}: batch 1, random inputs, {text}." for text, names in timings.items()]
+    notes += _memory_notes(rows)
     notes += _environment_notes(record)
     for entry in rows:
         if entry["shared_with"]:
@@ -127,15 +156,17 @@ def _notes(record: dict[str, Any]) -> list[str]:
 
 
 def table_markdown(record: dict[str, Any]) -> str:
-    """One table of :func:`table_record` as a Markdown section: the paper's columns, then the notes."""
+    """One table of :func:`table_record` as a Markdown section: the paper's columns and the training's
+    memory per sample, then the notes."""
     lines = [
         f"## {record['title']} (`{record['table']}`)",
         "",
-        "| row | IoU | PQ | params (M) | FPS | paper |",
-        "|---|---:|---:|---:|---:|---|",
+        "| row | IoU | PQ | params (M) | FPS | train MiB/sample | paper |",
+        "|---|---:|---:|---:|---:|---:|---|",
     ]
     for entry in record["rows"]:
         cells = [_cell(entry, "iou", 2), _cell(entry, "pq", 2), _cell(entry, "params_m", 2), _cell(entry, "fps", 1)]
+        cells.append(_cell(entry, "train_mib_per_sample", 0))
         lines.append(f"| {entry['label']} (`{entry['row']}`) | {' | '.join(cells)} | {_paper_cell(entry['paper'])} |")
     lines += ["", *(f"- {note}" for note in _notes(record))]
     return "\n".join(lines) + "\n"
@@ -163,7 +194,10 @@ def header_markdown(context: dict[str, Any]) -> str:
             f"- Base: preset `{context['base']}`; each row applies its change "
             "(`polarbev.config.ABLATION_VARIANTS`) to it",
             "- Each row's numbers come from its own training run (rows with equal configurations share one), "
-            "trained, validated and timed by this command; params: trainable parameters of the model.",
+            "trained, validated and timed by this command; params: trainable parameters of the model; "
+            "train MiB/sample: the peak CUDA memory allocated during the row's training (weights, optimiser "
+            "state, activations, validation; of its last session when it was resumed) divided by the "
+            f"{settings['batch_size']} samples per forward pass.",
             f"- Environment of this command (each row's, unless its table's notes name another): {facts}",
             "",
         ]

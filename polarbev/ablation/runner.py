@@ -14,6 +14,7 @@ from polarbev.ablation.store import AblationSettings, RunFolder, differences
 from polarbev.config import preset
 from polarbev.training.config import TrainConfig
 from polarbev.training.distributed import pick_device
+from polarbev.training.step import compile_by_default
 
 Results = dict[str, dict[str, Any]]
 """Run name -> the run's ``result.json`` content."""
@@ -26,7 +27,8 @@ def say(message: str) -> None:
 
 @dataclass(frozen=True)
 class Execution:
-    """How the runs execute; none of it changes their numbers.
+    """How the runs execute; none of it is a stored setting (:class:`AblationSettings`) or changes what
+    a row measures, though the device and ``compile`` change how fast and in how much memory it trains.
 
     Attributes:
         base: the preset every row's change applies to (``TrainConfig.preset`` of each run).
@@ -34,6 +36,8 @@ class Execution:
         workers: DataLoader worker processes.
         progress: progress bars while training and validating.
         retrain: replace the runs whose stored settings differ instead of refusing to.
+        compile: run the training step through ``torch.compile`` (``TrainConfig.compile``); None: on
+            CUDA devices, not on the CPU (:func:`polarbev.training.step.compile_by_default`).
     """
 
     base: str
@@ -41,6 +45,7 @@ class Execution:
     workers: int
     progress: bool
     retrain: bool
+    compile: bool | None = None
 
 
 def train_config(
@@ -67,6 +72,7 @@ def train_config(
         seed=settings.seed,
         resume=str(folder.checkpoint) if folder.checkpoint.is_file() else None,
         device=execution.device,
+        compile=execution.compile,
         progress=execution.progress,
     )
 
@@ -95,6 +101,20 @@ def stale_folders(
     return stale
 
 
+def training_record(training: dict[str, Any], trained_minutes: float, compiled: bool) -> dict[str, Any]:
+    """The ``training`` record of a run's ``result.json`` from what :func:`polarbev.training.train`
+    returned: the final ``step``, why it ``stopped``, the ``minutes`` trained in all, whether the step
+    was ``compiled``, and ``peak_memory_per_sample_mib`` (MiB; None on the CPU) of the last training
+    session (a resumed run's after its resumption)."""
+    return {
+        "step": training["step"],
+        "stopped": training["stopped"],
+        "minutes": trained_minutes,
+        "compiled": compiled,
+        "peak_memory_per_sample_mib": training["peak_memory_per_sample_mib"],
+    }
+
+
 def complete_run(run: Run, folder: RunFolder, settings: AblationSettings, execution: Execution) -> dict | None:
     """The result of ``run``: read from its folder when it finished under ``settings``, else trained
     (resumed from its checkpoint when one is there), scored, timed and written to ``result.json``.
@@ -110,6 +130,7 @@ def complete_run(run: Run, folder: RunFolder, settings: AblationSettings, execut
         say(f"{tag}: skipped, finished under the same settings ({folder.path / 'result.json'})")
         return finished
     device = pick_device(execution.device, 0)
+    compiled = compile_by_default(device) if execution.compile is None else execution.compile
     trained_minutes = folder.trained_minutes(wanted)
     cfg = train_config(run, folder, settings, execution, trained_minutes)
     folder.start(wanted, trained_minutes)
@@ -134,7 +155,7 @@ def complete_run(run: Run, folder: RunFolder, settings: AblationSettings, execut
         "run": run.name,
         "folder": f"{folder.path.parent.name}/{folder.path.name}",
         "settings": wanted,
-        "training": {"step": training["step"], "stopped": training["stopped"], "minutes": trained_minutes},
+        "training": training_record(training, trained_minutes, compiled),
         "checkpoint": training["checkpoint"],
         "validation": scores,
         "params": params,
