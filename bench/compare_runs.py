@@ -1,9 +1,9 @@
 """Tabulate a before/after comparison written by ``bench/device_run.sh`` (``PART=compare``).
 
-Reads, from the folder given, ``train_step_{before,after}_{round}.json`` (bench_train_step.py)
-and ``bench_ops_graph_{before,after}.json`` (bench_ops.py --graph-only), and prints two markdown
-tables: the training step per precision (every round, and after / before of the medians over
-rounds), and the fused ops' CUDA-graph times (after / before per op, dtype, batch and pass).
+Reads, from the folder given, ``bench_ops_graph_{before,after}.json`` (bench_ops.py --graph-only)
+and prints the fused ops' CUDA-graph times as a markdown table (after / before per op, dtype, batch
+and pass). The training step is compared by ``python -m polarbev.benchmark.training`` in one run
+(eager against compiled).
 
     python bench/compare_runs.py OUT_FOLDER
 """
@@ -11,29 +11,12 @@ rounds), and the fused ops' CUDA-graph times (after / before per op, dtype, batc
 from __future__ import annotations
 
 import json
-import statistics
 import sys
 from pathlib import Path
 
 
 def _load(path: Path) -> dict | None:
     return json.loads(path.read_text()) if path.is_file() else None
-
-
-def train_step_table(folder: Path) -> list[str]:
-    """Rows: precision, each side's per-round step times (ms), the ratio of the medians."""
-    steps: dict[str, dict[str, list[float]]] = {}
-    for side in ("before", "after"):
-        for path in sorted(folder.glob(f"train_step_{side}_*.json")):
-            for row in json.loads(path.read_text())["rows"]:
-                steps.setdefault(row["precision"], {}).setdefault(side, []).append(row["step_ms"])
-    lines = ["| training step | before ms (rounds) | after ms (rounds) | after / before |", "|---|---|---|---|"]
-    for precision, sides in steps.items():
-        before, after = sides.get("before", []), sides.get("after", [])
-        ratio = f"{statistics.median(after) / statistics.median(before):.3f}" if before and after else ""
-        cells = [", ".join(f"{value:.1f}" for value in values) for values in (before, after)]
-        lines.append(f"| {precision} | {cells[0]} | {cells[1]} | {ratio} |")
-    return lines
 
 
 def graph_table(folder: Path) -> list[str]:
@@ -60,7 +43,7 @@ def graph_table(folder: Path) -> list[str]:
 
 def main() -> None:
     folder = Path(sys.argv[1])
-    print("\n".join([*train_step_table(folder), "", *graph_table(folder)]))
+    print("\n".join(graph_table(folder)))
 
 
 if __name__ == "__main__":

@@ -2,7 +2,8 @@
 # The GPU run of the benchmarks: the GPU tests of the engine and the kernels (TESTS=0 skips them), then
 # the parts switched on:
 #   RING=1        the fused ring-conv benchmark (python -m polarbev.benchmark.ring_conv; RING_ARGS="--quick")
-#   STEP=1        the bf16 training step GPU-only and fed by the loader from 1600x900 synthetic cameras
+#   STEP=1        the trainer's bf16 step, eager and compiled, GPU-only and fed by its loader from 1600x900
+#                 synthetic cameras (python -m polarbev.benchmark.training; STEP_ARGS="--quick")
 #   SPLAT=1       the depth-splat kernel against its index_add_ reference (python -m polarbev.benchmark.depth_splat)
 #   TRANSFORMS=1  height- vs depth-based and polar vs rectangular FPS (python -m polarbev.benchmark.view_transforms;
 #                 about 25 s per model and variant on an H100, 9 of them)
@@ -47,8 +48,9 @@ if [ "${RING:-0}" = 1 ]; then
   pack
 fi
 if [ "${STEP:-0}" = 1 ]; then
-  timeout "${STEP_TIMEOUT:-240}" python bench/bench_train_step.py --data-loader --camera-size 1600x900 \
-    --precision bf16 --json "$RESULTS/train_step.json" 2>&1 | tee "$RESULTS/train_step.log" | tail -8
+  # shellcheck disable=SC2086
+  timeout "${STEP_TIMEOUT:-480}" python -m polarbev.benchmark.training --camera-size 1600x900 ${STEP_ARGS:-} \
+    --json "$RESULTS/train_step.json" 2>&1 | tee "$RESULTS/train_step.log" | grep -v "random init" | tail -8
   pack
 fi
 if [ "${SPLAT:-0}" = 1 ]; then

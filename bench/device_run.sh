@@ -1,11 +1,9 @@
 #!/usr/bin/env bash
 # One device-machine session: record the environment, run the GPU tests, compare this checkout with
 # an older one (BEFORE) in the same run, then benchmark the fused ops in full.
-#   PART=compare: the eager training step (bench_train_step.py) and the fused ops' CUDA-graph times
-#                 (bench_ops.py --graph-only), BEFORE and this checkout interleaved, each twice.
+#   PART=compare: the fused ops' CUDA-graph times (bench_ops.py --graph-only), BEFORE and this checkout.
 #   PART=bench:   bench_ops.py with eager and graph times (this checkout).
 #   PART=all (default): both, after the GPU tests.
-#   bench_train_step.py runs on polarbev.benchmark.training, so BEFORE must be a commit that has it.
 # BEFORE: a source tree of the older commit, e.g. `mkdir .before && git archive HEAD~1 | tar -x -C .before`
 # (git-ignored; carry it to the device machine). Wheels the machine lacks (efficientnet-pytorch) go in .whl/.
 # Usage (repository root, CUDA machine): OUT=/some/dir [BEFORE=.before] [PART=all] bash bench/device_run.sh
@@ -35,14 +33,10 @@ if [ "$PART" != bench ]; then
     -W ignore 2>&1 | tee "$OUT/gpu_tests.log" | tail -8
 fi
 if [ "$PART" != bench ] && [ -n "$before" ]; then
-  for round in 1 2; do
-    for side in before after; do
-      tree=$before; [ $side = after ] && tree=$after
-      run_in "$tree" timeout 240 python "$after/bench/bench_train_step.py" --json "$OUT/train_step_${side}_${round}.json" \
-        2>&1 | grep -v "random init" | sed "s/^/$side $round: /"
-      [ "$round" = 1 ] && run_in "$tree" timeout 240 python "$after/bench/bench_ops.py" --graph-only \
+  for side in before after; do
+    tree=$before; [ $side = after ] && tree=$after
+    run_in "$tree" timeout 240 python "$after/bench/bench_ops.py" --graph-only \
         --json "$OUT/bench_ops_graph_${side}.json" --markdown "$OUT/bench_ops_graph_${side}.md" > "$OUT/graph_${side}.log" 2>&1
-    done
   done
   python "$after/bench/compare_runs.py" "$OUT" | tee "$OUT/compare.md"
 fi

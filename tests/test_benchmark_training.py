@@ -1,4 +1,4 @@
-"""The training-step rate benchmark on the CPU: tiny preset, a tiny synthetic dataset."""
+"""The trainer's step benchmark on the CPU: tiny preset, a small synthetic dataset, eager steps."""
 
 import itertools
 import math
@@ -8,28 +8,32 @@ import pytest
 import torch
 
 import polarbev
+from polarbev.benchmark import training
 from polarbev.benchmark.training import (
-    LABEL_SET,
-    TrainingStep,
+    benchmark_config,
     camera_size_for,
-    device_batches,
-    measure_step_rate,
-    random_training_batch,
+    step_rates,
     synthetic_dataset,
-    training_loader,
-    training_rates,
+    timed_steps,
+    training_rows,
 )
 from polarbev.data.transforms import resize_crop_for
-from polarbev.demo import VERSION, DatasetSpec
+from polarbev.demo import DatasetSpec
+from polarbev.training import Trainer
+from polarbev.training.distributed import init_distributed
+from polarbev.training.loop import training_batches
 
 TINY = polarbev.preset("tiny")
-TRAIN_SAMPLES = 4
-"""Samples of the fixture's train split: one train scene of 4 keyframes (the other scene is val)."""
 
 
 @pytest.fixture(scope="module")
-def dataroot(tmp_path_factory):
-    return synthetic_dataset(TINY, tmp_path_factory.mktemp("cache"), scenes=2, samples_per_scene=4, workers=1)
+def cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("cache")
+
+
+@pytest.fixture(scope="module")
+def dataroot(cache):
+    return synthetic_dataset(TINY, cache, training.SCENES, training.SAMPLES_PER_SCENE, workers=2)
 
 
 def test_camera_size_is_the_smallest_render_the_input_takes_without_upscaling():
@@ -44,73 +48,73 @@ def test_camera_size_is_the_smallest_render_the_input_takes_without_upscaling():
     assert resize_crop_for(width - 16, height - 9, image).scale > 1, "the next smaller 16:9 render is upscaled"
 
 
-def test_random_batch_has_the_layout_of_a_loader_batch(dataroot):
-    loader = training_loader(TINY, dataroot, VERSION, "train", batch=2, workers=0)
-    real = next(iter(loader))
-    fake = random_training_batch(TINY, 2, torch.Generator().manual_seed(0), "cpu")
-    assert real["images"].shape == (2, 6, 3, TINY.image.height, TINY.image.width)
-    for key in ("images", "lidar2img"):
-        assert (fake[key].shape, fake[key].dtype) == (real[key].shape, real[key].dtype), key
-    for key, value in fake["targets"][LABEL_SET].items():
-        expected = real["targets"][LABEL_SET][key]
-        assert (value.shape, value.dtype) == (expected.shape, expected.dtype), key
+def test_the_benchmarked_config_is_a_training_run_without_accumulation(dataroot, tmp_path):
+    cfg = benchmark_config("tiny", dataroot, tmp_path, batch=2, precision="bf16", compile=True, workers=1, device="cpu")
+    assert (cfg.batch_size, cfg.accumulation_steps(1), cfg.precision, cfg.compile) == (2, 1, "bf16", True)
+    assert cfg.overrides == {"model": {"num_iterations": training.ITERATIONS}}
+    assert (cfg.steps, cfg.log_every) == (training.SCHEDULE_STEPS, training.LOG_EVERY)
 
 
-def test_loader_batches_cycle_over_epochs(dataroot):
-    loader = training_loader(TINY, dataroot, VERSION, "train", batch=2, workers=0)
-    assert len(loader) == TRAIN_SAMPLES // 2
-    batches = list(itertools.islice(device_batches(loader, torch.device("cpu")), 5))
-    tokens = [token for batch in batches for token in batch["sample_token"]]
-    assert len(set(tokens[:4])) == len(set(tokens[4:8])) == 4, "each epoch holds every sample once"
-    assert set(tokens[:4]) == set(tokens[4:8])
-
-
-def test_training_step_changes_the_weights_and_keeps_the_callers_random_state():
-    state = torch.get_rng_state()
-    step = TrainingStep(TINY, "fp32", "cpu", seed=3)
-    assert torch.equal(torch.get_rng_state(), state)
-    twin = TrainingStep(TINY, "fp32", "cpu", seed=3)
-    assert all(torch.equal(a, b) for a, b in zip(step.model.parameters(), twin.model.parameters(), strict=True))
-    before = [parameter.detach().clone() for parameter in step.parameters]
-    loss = step(random_training_batch(TINY, 1, torch.Generator().manual_seed(0), "cpu"))
-    assert loss.shape == () and math.isfinite(loss.item())
-    changed = [not torch.equal(old, new) for old, new in zip(before, step.parameters, strict=True)]
-    assert sum(changed) > len(changed) // 2, f"only {sum(changed)} of {len(changed)} parameters moved"
-
-
-def test_unknown_precision_is_rejected():
-    with pytest.raises(ValueError, match="precision must be one of"):
-        TrainingStep(TINY, "fp16", "cpu")
-
-
-def test_measure_step_rate_runs_warmup_then_timed_steps():
-    calls = []
-    batches = itertools.repeat({"images": torch.zeros(3, 6, 3, 8, 8)})
-    rate = measure_step_rate(calls.append, batches, steps=4, warmup=2, device="cpu")
-    assert len(calls) == 6
-    assert (rate["steps"], rate["batch"]) == (4, 3)
-    assert rate["samples_per_s"] == pytest.approx(3 / rate["step_ms"] * 1e3)
-    with pytest.raises(ValueError, match="steps must be >= 1"):
-        measure_step_rate(calls.append, batches, steps=0, warmup=0, device="cpu")
-
-
-@pytest.mark.parametrize(("workers", "precision"), [(0, "fp32"), (1, "bf16")])
-def test_training_rates_measure_both_modes(dataroot, workers, precision):
-    rates = training_rates(
-        TINY, dataroot, VERSION, "train", batch=2, precision=precision, workers=workers, steps=2, warmup=1, device="cpu"
+def test_timed_steps_are_the_trainers_steps_after_the_warmup(dataroot, tmp_path, monkeypatch):
+    cfg = benchmark_config(
+        "tiny", dataroot, tmp_path, batch=2, precision="fp32", compile=False, workers=0, device="cpu"
     )
+    trainer = Trainer(cfg, init_distributed("cpu"))
+    before = [parameter.detach().clone() for parameter in trainer.model.parameters()]
+    reads = []
+    read = trainer.pending.read
+    monkeypatch.setattr(trainer.pending, "read", lambda: reads.append(trainer.position.step) or read())
+    rate = timed_steps(trainer, training_batches(trainer.loader, trainer.sampler, trainer.position), 12, warmup=2)
+    assert trainer.position.step == 14 and trainer.step.steps_done == 14
+    assert reads == [2, 2 + training.LOG_EVERY, 14], (
+        "one read after the warmup, then every LOG_EVERY steps and at the end"
+    )
+    assert (rate["steps"], rate["batch"]) == (12, 2)
+    assert rate["samples_per_s"] == pytest.approx(2 / rate["step_ms"] * 1e3)
+    assert "peak_memory_mib" not in rate, "no GPU memory figure on the CPU"
+    moved = [not torch.equal(old, new) for old, new in zip(before, trainer.model.parameters(), strict=True)]
+    assert sum(moved) > len(moved) // 2, f"only {sum(moved)} of {len(moved)} parameters moved"
+    with pytest.raises(ValueError, match="steps must be >= 1"):
+        timed_steps(trainer, iter([]), steps=0, warmup=0)
+
+
+@pytest.mark.parametrize("workers", [0, 1])
+def test_training_rows_measure_gpu_only_and_loader_fed(cache, dataroot, workers):
+    (row,) = training_rows(
+        torch.device("cpu"), cache, names=("tiny",), batch=2, precision="fp32", modes=(False,), steps=2, warmup=1,
+        workers=workers,
+    )  # fmt: skip
     for mode in ("gpu_only", "data_loader"):
-        rate = rates[mode]
+        rate = row[mode]
         assert (rate["steps"], rate["batch"]) == (2, 2), mode
         assert math.isfinite(rate["samples_per_s"]) and rate["samples_per_s"] > 0, mode
-        assert rate["samples_per_s"] == pytest.approx(2 / rate["step_ms"] * 1e3), mode
-    ratio = rates["data_loader"]["samples_per_s"] / rates["gpu_only"]["samples_per_s"]
-    assert rates["data_bound_fraction"] == pytest.approx(1 - ratio)
-    expected = {"batch": 2, "precision": precision, "workers": workers, "device": "cpu", "device_name": "cpu"}
-    assert {key: rates[key] for key in expected} == expected
+    ratio = row["data_loader"]["samples_per_s"] / row["gpu_only"]["samples_per_s"]
+    assert row["data_bound_fraction"] == pytest.approx(1 - ratio)
+    assert row["first_step_s"] > 0
+    expected = {"mode": "eager", "image": "64x128", "batch": 2, "workers": workers, "device": "cpu"}
+    assert {key: row[key] for key in expected} == expected
+    assert row["camera_size"] == "128x72" and row["case"].startswith("tiny T=2")
     assert not multiprocessing.active_children(), "the loader's workers are shut down"
 
 
-def test_a_split_smaller_than_one_batch_is_a_clear_error(dataroot):
-    with pytest.raises(ValueError, match=f"has {TRAIN_SAMPLES} samples, fewer than one batch of {TRAIN_SAMPLES + 1}"):
-        training_rates(TINY, dataroot, VERSION, "train", batch=TRAIN_SAMPLES + 1, workers=0, device="cpu")
+def test_a_split_smaller_than_one_batch_is_a_clear_error(dataroot, tmp_path):
+    train_samples = 8 * training.SAMPLES_PER_SCENE
+    cfg = benchmark_config(
+        "tiny", dataroot, tmp_path, batch=train_samples + 1, precision="fp32", compile=False, workers=0, device="cpu"
+    )
+    with pytest.raises(
+        ValueError, match=f"{train_samples} training samples, fewer than one batch of {train_samples + 1}"
+    ):
+        step_rates(cfg, steps=1, warmup=0)
+
+
+def test_rows_of_the_first_batch_repeat_without_the_loader(dataroot, tmp_path):
+    """GPU-only feeds one resident batch: the loader is not read during those steps."""
+    cfg = benchmark_config(
+        "tiny", dataroot, tmp_path, batch=2, precision="fp32", compile=False, workers=0, device="cpu"
+    )
+    trainer = Trainer(cfg, init_distributed("cpu"))
+    batches = training_batches(trainer.loader, trainer.sampler, trainer.position)
+    first = next(batches)
+    timed_steps(trainer, itertools.repeat(first), steps=3, warmup=0)
+    assert trainer.position.sample == 2, "only the first batch was drawn from the loader"

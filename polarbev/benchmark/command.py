@@ -52,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
         if not args.quick:
             record("throughput", suite.throughput_rows(device))
         if not args.no_training:
-            record("training", suite.training_rate(device, args.cache_dir, quick=args.quick))
+            record("training", suite.training_rows(device, args.cache_dir, quick=args.quick))
     if not args.no_cpu or device.type == "cpu":
         record("cpu", suite.cpu_rows(quick=args.quick))
     if args.compile and device.type == "cuda":

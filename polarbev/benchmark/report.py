@@ -33,6 +33,24 @@ def _stage_table(stages: dict[str, dict[str, float]]) -> list[str]:
     return lines
 
 
+def _training_table(rows: list[dict]) -> list[str]:
+    lines = [
+        "| case | image | mode | GPU-only samples/s | ms/step | loader-fed samples/s | loader/GPU-only | "
+        "first step s | peak MiB/sample | cameras | workers |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for row in rows:
+        gpu, fed = row["gpu_only"], row["data_loader"]
+        memory = gpu.get("peak_memory_per_sample_mib")
+        lines.append(
+            f"| {row['case']} {row['precision']} | {row['image']} | {row['mode']} | {gpu['samples_per_s']:.1f} | "
+            f"{gpu['step_ms']:.1f} | {fed['samples_per_s']:.1f} | {1 - row['data_bound_fraction']:.2f} | "
+            f"{row['first_step_s']:.1f} | {'' if memory is None else f'{memory:.0f}'} | {row['camera_size']} | "
+            f"{row['workers']} |"
+        )
+    return lines
+
+
 def _scores(scores: dict[str, float]) -> str:
     return ", ".join(f"{key} {value:.4g}" for key, value in scores.items())
 
@@ -59,8 +77,8 @@ def markdown(results: dict) -> str:
         for sample, engines in results["agreement"].items():
             lines += [f"- {sample}:", *(f"  - {engine}: {_scores(scores)}" for engine, scores in engines.items())]
     if results.get("training"):
-        training = results["training"]
-        lines += ["", "## Training step rate", "", "```", json.dumps(training, indent=2), "```"]
+        lines += ["", "## Training step (the trainer's own: fused AdamW, schedule, metrics on the device)", ""]
+        lines += _training_table(results["training"])
     if results.get("profile"):
         lines += ["", "## Top kernels of the float16 engine (torch.profiler, 10 forwards)", "", "```"]
         lines += [results["profile"], "```"]

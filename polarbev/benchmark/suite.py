@@ -9,6 +9,7 @@ from collections.abc import Iterable
 import torch
 
 from polarbev import runtime
+from polarbev.benchmark import training
 from polarbev.benchmark.end_to_end import (
     COMPILED_VARIANT,
     CPU_CASES,
@@ -24,7 +25,6 @@ from polarbev.benchmark.end_to_end import (
 )
 from polarbev.benchmark.stages import eager_breakdown, engine_breakdown
 from polarbev.benchmark.timing import latency_ms
-from polarbev.benchmark.training import synthetic_dataset, training_rates
 from polarbev.inference import agreement, optimize
 from polarbev.model import PolarBEV
 from polarbev.runtime import set_backend
@@ -38,10 +38,11 @@ ENGINE_DTYPE = torch.float16
 the eager float32 model at 0.994 even with random weights, where bfloat16's 8-bit mantissa gives
 0.967 (0.994 with trained weights; on the CPU). Its range suffices for PolarBEV's activations, and
 :func:`polarbev.inference.optimize` refuses an engine whose outputs overflow."""
-TRAINING_SCENES = 10
-TRAINING_SAMPLES_PER_SCENE = 12
-"""The synthetic dataset of the training rate and of the agreement sample: 8 train scenes, 96
-samples, 12 batches of 8 (the loader's epochs repeat over the timed steps, as in training)."""
+AGREEMENT_SCENES, AGREEMENT_SAMPLES_PER_SCENE = training.SCENES, training.SAMPLES_PER_SCENE
+"""The synthetic dataset of the agreement sample, rendered at the model's input size (that of the
+training rows at that size when they render no larger cameras)."""
+NUSCENES_CAMERA_SIZE = (1600, 900)
+"""(width, height) of the training rows' camera JPEGs: nuScenes' own, decoded as a user's loader decodes them."""
 
 
 def _peak_memory_mib(device: torch.device) -> float | None:
@@ -200,7 +201,7 @@ def agreement_rows(device: torch.device, cache_dir: str | None) -> dict[str, dic
     images, lidar2img = synthetic_sample(dataroot, demo.VERSION, trained.config)
     rows = {"shipped demo checkpoint (tiny), demo val sample": engine_agreement(trained, images, lidar2img, device)}
     model = random_model(STAGE_CASE, device)
-    dataroot = synthetic_dataset(model.config, root, TRAINING_SCENES, TRAINING_SAMPLES_PER_SCENE, workers)
+    dataroot = training.synthetic_dataset(model.config, root, AGREEMENT_SCENES, AGREEMENT_SAMPLES_PER_SCENE, workers)
     images, lidar2img = synthetic_sample(dataroot, demo.VERSION, model.config)
     rows["default model (random weights), 224x480 synthetic val sample"] = engine_agreement(
         model, images, lidar2img, device
@@ -208,14 +209,16 @@ def agreement_rows(device: torch.device, cache_dir: str | None) -> dict[str, dic
     return rows
 
 
-def training_rate(device: torch.device, cache_dir: str | None, quick: bool) -> dict:
-    """The bfloat16 training step of the default model at batch 8, GPU-only and fed by the data
-    loader over a synthetic dataset rendered at its input size (:mod:`polarbev.benchmark.training`)."""
+def training_rows(device: torch.device, cache_dir: str | None, quick: bool) -> list[dict]:
+    """The trainer's bf16 step of the default model at batch 8, eager and compiled, GPU-only and fed by
+    its loader from 1600 x 900 JPEGs (:mod:`polarbev.benchmark.training`), at 224x480 and 448x960
+    (``quick``: 224x480, 10 timed steps)."""
     from polarbev import demo
 
-    config = STAGE_CASE.config
-    dataroot = synthetic_dataset(
-        config, demo.cache_root(cache_dir), TRAINING_SCENES, TRAINING_SAMPLES_PER_SCENE, runtime.available_cpus()
+    return training.training_rows(
+        device,
+        demo.cache_root(cache_dir),
+        names=training.TRAINING_CASES[:1] if quick else training.TRAINING_CASES,
+        steps=10 if quick else 30,
+        camera_size=NUSCENES_CAMERA_SIZE,
     )
-    steps = 5 if quick else 30
-    return training_rates(config, dataroot, demo.VERSION, "train", batch=8, steps=steps, warmup=5, device=device)

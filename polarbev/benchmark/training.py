@@ -1,48 +1,58 @@
-"""The training-step rate, GPU-only and fed by the real data loader: is training data-bound?
+"""The trainer's own step, timed: eager and compiled, GPU-only and fed by the data loader.
 
-Both modes time the same eager step (:class:`TrainingStep`: ``zero_grad``, the forward under
-autocast, :class:`~polarbev.losses.PolarBEVLoss`, the backward, gradient clipping at 5 and an
-AdamW step):
+Every figure times :meth:`polarbev.training.Trainer.optimiser_step` of a :class:`~polarbev.training.Trainer`
+built as ``polarbev train`` builds it (its loader, fused AdamW on CUDA, the one-cycle schedule, the
+gradient scaler under fp16, the losses kept on the device and read every :data:`LOG_EVERY` steps),
+over a synthetic nuScenes-format dataset, in two modes:
 
-1. GPU-only: one random batch, already on the device, fed again and again;
-2. with the data loader: batches of :class:`~polarbev.data.NuScenesBEV` through
-   :func:`~polarbev.data.make_dataloader`, moved to the device as the trainer moves them; the time
-   of a step includes the wait for its batch.
+1. GPU-only: one batch of the loader, already on the device, fed again and again;
+2. loader-fed: the trainer's own loader (its sampler, workers and page-locked memory), each batch
+   moved to the device inside the step; a step's time includes its wait for the batch.
 
 ``data_bound_fraction`` = 1 - (loader rate) / (GPU-only rate) is the share of the GPU-only rate the
-loader loses: near 0 (or below, within the noise) the step is compute-bound; near 1 the model waits
-for data. :func:`synthetic_dataset` writes a nuScenes-format dataset whose camera images need no
-resize for the model's input (:func:`camera_size_for`), to measure without the nuScenes download.
+loader loses: near 0 (or below, within the noise) the step is compute-bound; near 1 it waits for
+data. Each measurement also gives the first step's time (with ``compile``, the compilation) and the
+peak GPU memory per sample. :func:`synthetic_dataset` writes the dataset, whose cameras are by
+default the smallest render the input takes without upscaling (:func:`camera_size_for`);
+``camera_size`` chooses others, e.g. nuScenes' 1600 x 900.
+
+    python -m polarbev.benchmark.training --json training.json [--camera-size 1600x900] [--quick]
 """
 
 from __future__ import annotations
 
+import argparse
 import itertools
+import json
+import tempfile
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import torch
-from torch.utils.data import DataLoader
 
+from polarbev.atomic import atomic_write_text
 from polarbev.benchmark.timing import synchronize
-from polarbev.config import ImageConfig, PolarBEVConfig
-from polarbev.demo import pick_device
-from polarbev.geometry import ring_rig_lidar2img
-from polarbev.losses import PolarBEVLoss
-from polarbev.model import PolarBEV
-from polarbev.runtime import default_loader_workers
-from polarbev.training.evaluation import autocast, move_batch
+from polarbev.config import ImageConfig, PolarBEVConfig, preset
+from polarbev.data.synthetic.writer import VERSION
+from polarbev.runtime import available_cpus, default_loader_workers
+from polarbev.training.config import TrainConfig
+from polarbev.training.distributed import init_distributed
+from polarbev.training.evaluation import move_batch
+from polarbev.training.loop import Trainer, training_batches
 
-PRECISIONS = ("bf16", "fp32")
-"""Precisions of the step: bf16 autocast, or none (fp16 would need the trainer's gradient scaler)."""
-LABEL_SET = "train"
-"""The label set of a batch's ``targets`` that the loss reads (the trainer's name)."""
-LEARNING_RATE = 1e-4
-WEIGHT_DECAY = 1e-7
-GRAD_CLIP = 5.0
-"""Largest gradient norm over the model's and the loss's parameters after clipping."""
+TRAINING_CASES = ("fast_224x480", "large_448x960")
+"""Presets whose training step ``polarbev bench`` times (the default model at both input sizes, T = 2)."""
+ITERATIONS = 2
+LOG_EVERY = 10
+"""Steps between the host reads of the losses in the timed steps: :class:`TrainConfig`'s default, as in a run."""
+SCHEDULE_STEPS = 30_000
+"""The one-cycle schedule's length: the paper's recipe (the learning rate of a step does not change its time)."""
+SCENES = 10
+SAMPLES_PER_SCENE = 12
+"""The synthetic dataset: 10 scenes (8 in the train split) of 12 keyframes, 12 batches of 8 per epoch
+(the trainer's loader workers persist over the epochs)."""
 
 Batch = dict[str, Any]
 
@@ -80,147 +90,115 @@ def synthetic_dataset(
     return ensure_dataset(Path(root), spec, workers, progress=False)
 
 
-def random_training_batch(
-    config: PolarBEVConfig, batch: int, generator: torch.Generator, device: torch.device | str
-) -> Batch:
-    """A batch of random inputs and targets on ``device``, in the layout the trainer's step reads.
-
-    ``images`` (B, N, 3, H, W) uint8 uniform in 0..255; ``lidar2img`` (B, N, 4, 4), the ring rig of
-    :func:`polarbev.geometry.ring_rig_lidar2img` for every sample; ``targets[LABEL_SET]`` on the
-    Cartesian grid (X, Y): ``segmentation`` (B, X, Y) int64 (5 % vehicle cells), ``centerness``
-    (B, 1, X, Y) in [0, 1), ``offset`` (B, 2, X, Y) cells, 255 outside vehicle cells.
-    """
-    cameras, height, width = config.model.num_cameras, config.image.height, config.image.width
-    size_x, size_y = config.bev.shape
-    images = torch.randint(0, 256, (batch, cameras, 3, height, width), generator=generator, dtype=torch.uint8)
-    lidar2img = ring_rig_lidar2img(cameras, (height, width)).expand(batch, -1, -1, -1).contiguous()
-    segmentation = (torch.rand(batch, size_x, size_y, generator=generator) < 0.05).long()
-    centerness = torch.rand(batch, 1, size_x, size_y, generator=generator)
-    offset = torch.randn(batch, 2, size_x, size_y, generator=generator)
-    offset = torch.where(segmentation.unsqueeze(1).bool(), offset, torch.tensor(255.0))
-    targets = {"segmentation": segmentation, "centerness": centerness, "offset": offset}
-    return move_batch({"images": images, "lidar2img": lidar2img, "targets": {LABEL_SET: targets}}, torch.device(device))
-
-
-class TrainingStep:
-    """A fresh model of ``config`` on ``device`` with its loss and AdamW, stepped one batch per call.
-
-    The step is the trainer's without gradient accumulation, the LR schedule or the gradient scaler:
-    ``zero_grad``, the forward under ``precision``'s autocast, the loss on ``targets[LABEL_SET]``,
-    the backward, clipping at :data:`GRAD_CLIP`, an AdamW step (lr 1e-4, weight decay 1e-7). The
-    weights are drawn from ``seed`` without touching the caller's random state.
-    """
-
-    def __init__(self, config: PolarBEVConfig, precision: str, device: torch.device | str, seed: int = 0) -> None:
-        if precision not in PRECISIONS:
-            raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
-        self.precision = precision
-        self.device = torch.device(device)
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(seed)
-            self.model = PolarBEV(config).to(self.device).train()
-        self.criterion = PolarBEVLoss().to(self.device)
-        self.parameters = [*self.model.parameters(), *self.criterion.parameters()]
-        self.optimizer = torch.optim.AdamW(self.parameters, lr=LEARNING_RATE, weight_decay=WEIGHT_DECAY)
-
-    def __call__(self, batch: Batch) -> torch.Tensor:
-        """One optimiser step on ``batch`` (on the device); returns the 0-dim loss, detached, unread."""
-        self.optimizer.zero_grad(set_to_none=True)
-        with autocast(self.device, self.precision):
-            outputs = self.model(batch["images"], batch["lidar2img"])
-        loss, _ = self.criterion(outputs, batch["targets"][LABEL_SET])
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(self.parameters, GRAD_CLIP)
-        self.optimizer.step()
-        return loss.detach()
+def benchmark_config(
+    name: str,
+    dataroot: str | Path,
+    output_dir: str | Path,
+    batch: int,
+    precision: str,
+    compile: bool,
+    workers: int,
+    device: str,
+) -> TrainConfig:
+    """The :class:`TrainConfig` of a benchmarked step: preset ``name`` at T = :data:`ITERATIONS` on the
+    synthetic dataset ``dataroot``, ``batch`` samples per step (no accumulation), the paper's schedule
+    length; ``output_dir`` receives nothing but the trainer's empty metrics log."""
+    return TrainConfig(
+        dataroot=str(dataroot),
+        output_dir=str(output_dir),
+        version=VERSION,
+        preset=name,
+        overrides={"model": {"num_iterations": ITERATIONS}},
+        steps=SCHEDULE_STEPS,
+        batch_size=batch,
+        global_batch=None,
+        precision=precision,
+        num_workers=workers,
+        log_every=LOG_EVERY,
+        compile=compile,
+        device=device,
+        progress=False,
+    )
 
 
-def measure_step_rate(
-    step: Callable[[Batch], Any], batches: Iterator[Batch], steps: int, warmup: int, device: torch.device | str
-) -> dict[str, float | int]:
-    """Time ``steps`` calls of ``step``, each on the next of ``batches``, after ``warmup`` untimed ones.
+def timed_steps(trainer: Trainer, batches: Iterator[Batch], steps: int, warmup: int) -> dict[str, float | int]:
+    """Time ``steps`` optimiser steps of ``trainer`` on ``batches`` after ``warmup`` untimed ones.
 
-    The timed steps run back to back between two synchronisations of ``device``, so the time
-    covers their device work and whatever fetching the next batch costs.
-
-    Returns ``step_ms`` (milliseconds per step), ``samples_per_s``, ``steps`` and ``batch`` (samples
-    per timed batch, the size of ``images``' first dimension).
+    The timed steps run back to back between two synchronisations, the losses read every
+    :data:`LOG_EVERY` steps as a run reads them, so the time covers their device work, the reads and
+    whatever fetching the next batch costs. Returns ``step_ms``, ``samples_per_s``, ``steps``,
+    ``batch``, and on CUDA ``peak_memory_mib`` (the most allocated during the timed steps: weights,
+    gradients, optimiser state and activations) and ``peak_memory_per_sample_mib`` (that over ``batch``).
 
     Raises:
-        ValueError: ``steps`` < 1, ``warmup`` < 0, or timed batches of different sizes.
+        ValueError: ``steps`` < 1 or ``warmup`` < 0.
     """
     if steps < 1 or warmup < 0:
         raise ValueError(f"steps must be >= 1 and warmup >= 0, got {steps} and {warmup}")
-    device = torch.device(device)
+    device, batch = trainer.device, trainer.cfg.batch_size
     for _ in range(warmup):
-        step(next(batches))
-    sizes = set()
+        trainer.optimiser_step(batches)
+    trainer.pending.read()
     synchronize(device)
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
     start = time.perf_counter()
-    for _ in range(steps):
-        batch = next(batches)
-        sizes.add(batch["images"].shape[0])
-        step(batch)
+    for step in range(1, steps + 1):
+        trainer.optimiser_step(batches)
+        if step % LOG_EVERY == 0 or step == steps:
+            trainer.pending.read()
     synchronize(device)
     seconds = time.perf_counter() - start
-    if len(sizes) != 1:
-        raise ValueError(f"the timed batches have different sizes {sorted(sizes)}")
-    (size,) = sizes
-    return {"step_ms": seconds / steps * 1e3, "samples_per_s": size * steps / seconds, "steps": steps, "batch": size}
+    rate: dict[str, float | int] = {
+        "step_ms": seconds / steps * 1e3,
+        "samples_per_s": batch * steps / seconds,
+        "steps": steps,
+        "batch": batch,
+    }
+    if device.type == "cuda":
+        peak = torch.cuda.max_memory_allocated(device) / 2**20
+        rate |= {"peak_memory_mib": peak, "peak_memory_per_sample_mib": peak / batch}
+    return rate
 
 
-def gpu_only_rate(
-    step: TrainingStep, config: PolarBEVConfig, batch: int, steps: int, warmup: int, seed: int = 0
-) -> dict[str, float | int]:
-    """:func:`measure_step_rate` of ``step`` on one random batch of ``batch`` samples (drawn from
-    ``seed``) already on the step's device: the rate with no data loading."""
-    generator = torch.Generator().manual_seed(seed)
-    batches = itertools.repeat(random_training_batch(config, batch, generator, step.device))
-    return measure_step_rate(step, batches, steps, warmup, step.device)
+def first_step_seconds(trainer: Trainer, batches: Iterator[Batch]) -> float:
+    """Seconds of ``trainer``'s first optimiser step on ``batches``, synchronised: with compilation
+    on, the compiling of its forward, loss and backward; else the kernels' first launches."""
+    synchronize(trainer.device)
+    start = time.perf_counter()
+    trainer.optimiser_step(batches)
+    trainer.pending.read()
+    synchronize(trainer.device)
+    return time.perf_counter() - start
 
 
-def training_loader(
-    config: PolarBEVConfig,
-    dataroot: str | Path,
-    version: str,
-    split: str,
-    batch: int,
-    workers: int,
-    pin_memory: bool = False,
-) -> DataLoader:
-    """The shuffled loader of full batches of ``split`` with the trainer's targets (``config``'s grid,
-    invisible vehicles masked), read by ``workers`` processes (0: in this process), in page-locked
-    memory with ``pin_memory`` (as the trainer's loader on a GPU).
+def step_rates(cfg: TrainConfig, steps: int, warmup: int) -> dict[str, Any]:
+    """The trainer of ``cfg`` timed: its first step, then GPU-only and loader-fed (:func:`timed_steps`
+    each, with its own ``warmup``).
+
+    Returns ``first_step_s``, ``gpu_only``, ``data_loader``, ``data_bound_fraction`` and ``compiled``
+    (whether the step ran through ``torch.compile``).
 
     Raises:
-        ValueError: the split has fewer samples than one batch (the last incomplete batch is dropped).
+        ValueError: the training split has fewer samples than one batch (from the trainer).
     """
-    from polarbev.data import NuScenesBEV, make_dataloader
-
-    dataset = NuScenesBEV(dataroot, version, split, image=config.image, label_sets={LABEL_SET: (config.bev, "mask")})
-    if len(dataset) < batch:
-        raise ValueError(
-            f"split {split!r} of {dataroot} ({version}) has {len(dataset)} samples, fewer than one batch of {batch} "
-            "(incomplete batches are dropped)"
-        )
-    return make_dataloader(dataset, batch, shuffle=True, num_workers=workers, drop_last=True, pin_memory=pin_memory)
-
-
-def device_batches(loader: DataLoader, device: torch.device) -> Iterator[Batch]:
-    """Endless batches of ``loader``, epoch after epoch, each moved to ``device`` as the trainer moves them."""
-    while True:
-        for batch in loader:
-            yield move_batch(batch, device)
-
-
-def data_loader_rate(step: TrainingStep, loader: DataLoader, steps: int, warmup: int) -> dict[str, float | int]:
-    """:func:`measure_step_rate` of ``step`` fed by ``loader`` (cycled when it has fewer batches than
-    ``warmup + steps``); each step's time includes its wait for the batch and the copy to the device."""
-    batches = device_batches(loader, step.device)
+    trainer = Trainer(cfg, init_distributed(cfg.device))
+    batches = training_batches(trainer.loader, trainer.sampler, trainer.position)
     try:
-        return measure_step_rate(step, batches, steps, warmup, step.device)
+        first = first_step_seconds(trainer, batches)
+        resident = move_batch(next(batches), trainer.device)
+        gpu_only = timed_steps(trainer, itertools.repeat(resident), steps, warmup)
+        del resident
+        fed = timed_steps(trainer, batches, steps, warmup)
     finally:
         batches.close()
+    return {
+        "first_step_s": first,
+        "gpu_only": gpu_only,
+        "data_loader": fed,
+        "data_bound_fraction": 1.0 - fed["samples_per_s"] / gpu_only["samples_per_s"],
+        "compiled": trainer.step.compiled,
+    }
 
 
 def device_name(device: torch.device) -> str:
@@ -228,53 +206,96 @@ def device_name(device: torch.device) -> str:
     return torch.cuda.get_device_name(device) if device.type == "cuda" else device.type
 
 
-def training_rates(
-    config: PolarBEVConfig,
-    dataroot: str | Path,
-    version: str,
-    split: str,
+def training_rows(
+    device: torch.device,
+    cache_dir: str | Path,
+    names: tuple[str, ...] = TRAINING_CASES,
     batch: int = 8,
     precision: str = "bf16",
-    workers: int | None = None,
-    steps: int = 20,
+    modes: tuple[bool, ...] = (False, True),
+    steps: int = 30,
     warmup: int = 5,
-    device: torch.device | str | None = None,
-) -> dict[str, Any]:
-    """The training-step rate of a fresh ``config`` model GPU-only and fed by the data loader of ``split``.
+    camera_size: tuple[int, int] | None = None,
+    workers: int | None = None,
+) -> list[dict[str, Any]]:
+    """One row per preset of ``names`` and compile mode of ``modes`` (False: eager, True: compiled).
 
-    One :class:`TrainingStep` serves both measurements, GPU-only first; each has its own ``warmup``.
-
-    Args:
-        config: the model (and its input size and grid).
-        dataroot, version, split: the nuScenes-format data of the loader.
-        batch: samples per step.
-        precision: ``bf16`` (autocast) or ``fp32``.
-        workers: loader processes; None: :func:`polarbev.runtime.default_loader_workers`.
-        steps, warmup: timed and untimed steps of each measurement.
-        device: default CUDA when available, else the CPU.
-
-    Returns:
-        ``gpu_only`` and ``data_loader`` (each :func:`measure_step_rate`'s dict),
-        ``data_bound_fraction`` (1 - loader rate / GPU-only rate), and the settings ``batch``,
-        ``precision``, ``workers``, ``device`` and ``device_name``.
-
-    Raises:
-        ValueError: ``split`` has fewer samples than one batch (checked before anything is timed),
-            or an unknown ``precision``.
+    Each row is :func:`step_rates` of the trainer on a synthetic dataset under ``cache_dir`` rendered
+    for the preset's input (``camera_size``: the cameras' (width, height), default
+    :func:`camera_size_for`), read by ``workers`` loader processes (default: the trainer's), with the
+    case, mode, image size, batch, precision, workers, camera size and device named.
     """
-    device = pick_device("auto") if device is None else torch.device(device)
     workers = default_loader_workers() if workers is None else workers
-    loader = training_loader(config, dataroot, version, split, batch, workers, pin_memory=device.type == "cuda")
-    step = TrainingStep(config, precision, device)
-    gpu_only = gpu_only_rate(step, config, batch, steps, warmup)
-    with_loader = data_loader_rate(step, loader, steps, warmup)
-    return {
-        "gpu_only": gpu_only,
-        "data_loader": with_loader,
-        "data_bound_fraction": 1.0 - with_loader["samples_per_s"] / gpu_only["samples_per_s"],
-        "batch": batch,
-        "precision": precision,
-        "workers": workers,
-        "device": str(device),
-        "device_name": device_name(device),
-    }
+    rows = []
+    for name in names:
+        config = preset(name)
+        cameras = camera_size or camera_size_for(config.image)
+        dataroot = synthetic_dataset(config, cache_dir, SCENES, SAMPLES_PER_SCENE, available_cpus(), cameras)
+        for compile in modes:
+            with tempfile.TemporaryDirectory(prefix="polarbev-train-bench-") as output:
+                cfg = benchmark_config(name, dataroot, output, batch, precision, compile, workers, str(device))
+                rates = step_rates(cfg, steps, warmup)
+            rows.append(
+                {
+                    "case": f"{name} T={ITERATIONS} B={batch}",
+                    "image": f"{config.image.height}x{config.image.width}",
+                    "mode": "compiled" if rates["compiled"] else "eager",
+                    **rates,
+                    "batch": batch,
+                    "precision": precision,
+                    "workers": workers,
+                    "camera_size": f"{cameras[0]}x{cameras[1]}",
+                    "device": device_name(device),
+                }
+            )
+            print(format_training_row(rows[-1]), flush=True)
+    return rows
+
+
+def format_training_row(row: dict[str, Any]) -> str:
+    """One line of progress output for a training row."""
+    gpu, fed = row["gpu_only"], row["data_loader"]
+    memory = gpu.get("peak_memory_per_sample_mib")
+    memory_text = "" if memory is None else f", {memory:.0f} MiB/sample"
+    return (
+        f"train {row['case']:<26} {row['mode']:<8} GPU-only {gpu['samples_per_s']:7.1f} /s "
+        f"({gpu['step_ms']:.1f} ms), loader {fed['samples_per_s']:7.1f} /s, first step {row['first_step_s']:.1f} s"
+        f"{memory_text}"
+    )
+
+
+def camera_size_argument(text: str) -> tuple[int, int]:
+    """``1600x900`` -> (1600, 900)."""
+    width, separator, height = text.partition("x")
+    if not separator or not width.isdigit() or not height.isdigit():
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT, e.g. 1600x900, got {text!r}")
+    return int(width), int(height)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The training rows on the default device, written as JSON."""
+    from polarbev.demo import cache_root, pick_device
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--json", required=True, help="write the rows here (atomically)")
+    parser.add_argument("--camera-size", type=camera_size_argument, default=None, help="e.g. 1600x900")
+    parser.add_argument("--quick", action="store_true", help="224x480 only, 10 timed steps")
+    parser.add_argument("--eager-only", action="store_true", help="skip the compiled step")
+    parser.add_argument("--workers", type=int, default=None, help="loader processes (default: the trainer's)")
+    parser.add_argument("--cache-dir", default=None, help="where the synthetic dataset goes")
+    args = parser.parse_args(argv)
+    rows = training_rows(
+        pick_device("auto"),
+        cache_root(args.cache_dir),
+        names=TRAINING_CASES[:1] if args.quick else TRAINING_CASES,
+        modes=(False,) if args.eager_only else (False, True),
+        steps=10 if args.quick else 30,
+        camera_size=args.camera_size,
+        workers=args.workers,
+    )
+    atomic_write_text(Path(args.json), json.dumps(rows, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

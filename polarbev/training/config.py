@@ -26,7 +26,7 @@ RESUME_FIXED_FIELDS = (
 )
 """TrainConfig fields a resumed run must share with its checkpoint: they fix the model, the
 schedule, the data order or the maths of a step, so a different value would not continue the run.
-The others (paths, workers, device, intervals, time bound, progress) may change on resume."""
+The others (paths, workers, device, compilation, intervals, time bound, progress) may change on resume."""
 
 
 @dataclass
@@ -50,6 +50,9 @@ class TrainConfig:
         max_minutes: stop (and save) after this wall time, None = no bound.
         resume: a checkpoint to continue from exactly (model, optimiser, schedule, scaler,
             step, data position, random state).
+        compile: run the step's forward and loss through ``torch.compile``
+            (:class:`polarbev.training.step.TrainingStep`); None: on CUDA devices, not on the CPU.
+            A resume may change it.
     """
 
     dataroot: str
@@ -76,6 +79,7 @@ class TrainConfig:
     seed: int = 0
     resume: str | None = None
     device: str = "auto"
+    compile: bool | None = None
     progress: bool = True
 
     def __post_init__(self) -> None:

@@ -25,12 +25,12 @@ from polarbev.training.checkpoint import load_checkpoint, save_checkpoint
 from polarbev.training.config import RESUME_FIXED_FIELDS, TrainConfig
 from polarbev.training.data import build_datasets, evaluation_batches
 from polarbev.training.distributed import DistributedContext, init_distributed, shutdown_distributed, wrap_for_training
-from polarbev.training.evaluation import autocast, evaluate, move_batch
+from polarbev.training.evaluation import evaluate
 from polarbev.training.interrupt import StopRequest, ignore_interrupts
 from polarbev.training.metrics_log import MetricsLog
-from polarbev.training.optim import build_optimizer, build_scheduler
 from polarbev.training.sampler import ResumableShardedSampler
 from polarbev.training.state import capture_rng_state, restore_rng_state, seed_everything
+from polarbev.training.step import TrainingStep
 
 LOGGER = logging.getLogger(__name__)
 
@@ -186,17 +186,17 @@ class Trainer:
             collate_fn=_collate(),
             drop_last=True,
             pin_memory=self.device.type == "cuda",
+            persistent_workers=cfg.num_workers > 0,  # no new worker processes (and their start-up) every epoch
             worker_init_fn=ignore_interrupts,
             generator=torch.Generator().manual_seed(cfg.seed + context.rank),  # keeps the global RNG untouched
         )
         self.model = PolarBEV(self.model_config, weights_from_checkpoint=resume_state is not None).to(self.device)
         self.criterion = PolarBEVLoss().to(self.device)
-        self.wrapped = wrap_for_training(self.model, context)
-        self.parameters = [*self.wrapped.parameters(), *self.criterion.parameters()]
-        self.optimizer = build_optimizer(self.parameters, cfg.weight_decay)
-        self.scheduler = build_scheduler(self.optimizer, cfg.max_lr, cfg.steps)
-        self.scaler = torch.amp.GradScaler(self.device.type, enabled=cfg.precision == "fp16")
         self.accumulate = cfg.accumulation_steps(context.world_size)
+        self.step = TrainingStep.for_run(
+            self.model, wrap_for_training(self.model, context), self.criterion, cfg, self.accumulate
+        )
+        self.optimizer, self.scheduler, self.scaler = self.step.optimizer, self.step.scheduler, self.step.scaler
         self.position = Position()
         self.pending = PendingMetrics(context.distributed)
         self.log = MetricsLog(self.output_dir / "metrics.jsonl")
@@ -272,29 +272,12 @@ class Trainer:
     # -- steps -------------------------------------------------------------------------
 
     def optimiser_step(self, batches: Iterator[dict[str, Any]]) -> None:
-        """Forward/backward ``accumulate`` batches, clip, step, with no host sync.
+        """One :class:`TrainingStep` on the next ``accumulate`` batches, with no host sync.
 
         The loss components (means over the micro-batches) and the gradient norm go to
         :attr:`pending`, still on the device; :meth:`PendingMetrics.read` checks and reads them.
         """
-        self.optimizer.zero_grad(set_to_none=True)
-        means: dict[str, torch.Tensor] = {}
-        for micro in range(self.accumulate):
-            batch = move_batch(next(batches), self.device)
-            last = micro == self.accumulate - 1
-            sync = contextlib.nullcontext() if last or not self.context.distributed else self.wrapped.no_sync()
-            with sync:
-                with autocast(self.device, self.cfg.precision):
-                    outputs = self.wrapped(batch["images"], batch["lidar2img"])
-                loss, parts = self.criterion(outputs, batch["targets"]["train"])
-                self.scaler.scale(loss / self.accumulate).backward()
-            for name, value in parts.items():
-                means[name] = means.get(name, 0.0) + value / self.accumulate
-        self.scaler.unscale_(self.optimizer)
-        grad_norm = torch.nn.utils.clip_grad_norm_(self.parameters, self.cfg.grad_clip)
-        self.scaler.step(self.optimizer)
-        self.scaler.update()
-        self.scheduler.step()
+        means, grad_norm = self.step(batches)
         self.position.step += 1
         self.pending.record(self.position.step, means, grad_norm)
 
@@ -353,6 +336,8 @@ class Trainer:
             disable=not (cfg.progress and self.context.is_main),
         )
         throughput = Throughput(cfg.batch_size * self.accumulate * self.context.world_size, self.position.step)
+        if self.device.type == "cuda":
+            torch.cuda.reset_peak_memory_stats(self.device)
         started = time.monotonic()
         stopped = "finished"
         with self.stop:
@@ -388,11 +373,19 @@ class Trainer:
             "step": self.position.step,
             "stopped": stopped,
             "elapsed_s": time.monotonic() - started,
+            "peak_memory_per_sample_mib": self.peak_memory_per_sample_mib(),
             "validation": self.last_validation,
             "checkpoint": str(checkpoint) if checkpoint else None,
             "log": str(self.log.path),
             "plot": str(plot) if plot else None,
         }
+
+    def peak_memory_per_sample_mib(self) -> float | None:
+        """The most GPU memory allocated so far in :meth:`run` (weights, optimiser state, activations
+        and validation) over the samples of one forward pass (``batch_size``), in MiB; None off CUDA."""
+        if self.device.type != "cuda":
+            return None
+        return torch.cuda.max_memory_allocated(self.device) / 2**20 / self.cfg.batch_size
 
     def _log_training(self, progress: tqdm, throughput: Throughput, started: float) -> None:
         """Read the pending losses (one device sync) and log the current step's row.
@@ -480,7 +473,8 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     """Train (or resume) one run; under ``torchrun`` every process calls this.
 
     Returns the final step, why it stopped ("finished" / "time limit" / "interrupted"), the validation scores,
-    and the paths of the checkpoint, metrics log and curve plot (None on ranks > 0).
+    the peak GPU memory per sample (:meth:`Trainer.peak_memory_per_sample_mib`), and the paths of the
+    checkpoint, metrics log and curve plot (None on ranks > 0).
     """
     context = init_distributed(cfg.device)
     try:

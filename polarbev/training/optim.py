@@ -8,9 +8,10 @@ import torch
 from torch import nn
 
 
-def build_optimizer(parameters: Iterable[nn.Parameter], weight_decay: float) -> torch.optim.AdamW:
-    """AdamW over ``parameters`` (the schedule sets the learning rate)."""
-    return torch.optim.AdamW(list(parameters), lr=1.0, weight_decay=weight_decay)
+def build_optimizer(parameters: Iterable[nn.Parameter], weight_decay: float, fused: bool) -> torch.optim.AdamW:
+    """AdamW over ``parameters`` (the schedule sets the learning rate); ``fused`` (CUDA only) updates
+    all of them in one kernel instead of a loop of elementwise ops per tensor."""
+    return torch.optim.AdamW(list(parameters), lr=1.0, weight_decay=weight_decay, fused=fused)
 
 
 def build_scheduler(

@@ -128,6 +128,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="checkpoint to continue from exactly; options left out that fix the run (preset, --set, batch sizes, "
         "schedule, precision, seed, ...) come from it (default: a new run)",
     )
+    parser.add_argument(
+        "--compile",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="run the training step's forward and loss through torch.compile: faster on CUDA after a first "
+        "step of 1-3 minutes (default: on CUDA devices, off on the CPU)",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     # None: not given (a resume takes the checkpoint's)
     parser.set_defaults(**dict.fromkeys((*RESUME_FIXED_FIELDS, ENCODER)))
@@ -257,6 +264,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         max_val_samples=args.max_val_samples,
         resume=args.resume,
         device=args.device,
+        compile=args.compile,
         progress=not args.no_progress,
         **fixed,
     )
