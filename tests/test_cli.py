@@ -358,3 +358,13 @@ def test_every_field_a_resume_must_keep_has_its_option():
     train_parser = next(action for action in parser._actions if action.dest == "command").choices["train"]
     options = {option for action in train_parser._actions for option in action.option_strings}
     assert set(train_command.OPTIONS.values()) <= options
+
+
+@pytest.mark.parametrize(("given", "expected"), [((), None), (("--compile",), True), (("--no-compile",), False)])
+def test_compile_option_reaches_the_run_and_may_change_on_resume(
+    resumable: Path, tmp_path: Path, given: tuple[str, ...], expected: bool | None
+) -> None:
+    root = fake_dataroot(tmp_path / "data", "v1.0-mini")
+    base = ["--dataroot", str(root), "--output-dir", str(tmp_path / "out"), "--workers", "0"]
+    assert config_from_args(train_args(*base, *given)).compile is expected
+    assert config_from_args(train_args(*base, "--resume", str(resumable), *given)).compile is expected

@@ -31,7 +31,7 @@ CPU_COMPILE_BACKEND = "aot_eager"
 AOTAutograd without code generation, because inductor's CPU backward of this model aborts the
 process ("double free or corruption") with torch 2.13, so a CPU run compiles for checking only,
 not for speed (docs/training.md, "Compiled training step")."""
-COMPILE_MINUTES = {"cuda": "1-3", "cpu": "under 1"}
+COMPILE_TIME = {"cuda": "1-3 minutes", "cpu": "under a minute"}
 """About how long the first compiled step takes, by device type, as the log announces it."""
 
 Batch = dict[str, Any]
@@ -124,9 +124,9 @@ class TrainingStep:
         """
         if self.compiled and self.steps_done == 0:
             LOGGER.info(
-                "compiling the training step (torch.compile, %s backend): the first step takes about %s minutes",
+                "compiling the training step (torch.compile, %s backend): the first step takes about %s",
                 compile_backend(self.device),
-                COMPILE_MINUTES.get(self.device.type, "a few"),
+                COMPILE_TIME.get(self.device.type, "a few minutes"),
             )
         self.optimizer.zero_grad(set_to_none=True)
         means: dict[str, torch.Tensor] = {}
