@@ -28,9 +28,11 @@ LABEL_SET = "train"
 CUDA_COMPILE_BACKEND = "inductor"
 CPU_COMPILE_BACKEND = "aot_eager"
 """``torch.compile`` backends by device: inductor (generated Triton kernels) on CUDA; on the CPU
-AOTAutograd without code generation, because inductor's CPU backward of this model aborts the
-process ("double free or corruption") with torch 2.13, so a CPU run compiles for checking only,
-not for speed (docs/training.md, "Compiled training step")."""
+AOTAutograd without code generation, so a CPU run compiles for checking only, not for speed.
+Inductor's CPU backward of this model aborts the process ("double free or corruption") with
+torch 2.13: its multi-threaded vectorised C++ for an ``index_add`` along the last dimension of a
+channels-last gradient (the backward of the decoder's angular resize, an ``index_select``) writes
+past its buffer (pytorch/pytorch#191837); six lines of plain torch reproduce it."""
 COMPILE_TIME = {"cuda": "1-3 minutes", "cpu": "under a minute"}
 """About how long the first compiled step takes, by device type, as the log announces it."""
 
