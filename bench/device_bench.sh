@@ -3,7 +3,7 @@
 # the parts switched on:
 #   RING=1        the fused ring-conv benchmark (python -m polarbev.benchmark.ring_conv; RING_ARGS="--quick")
 #   STEP=1        the trainer's bf16 step, eager and compiled, GPU-only and fed by its loader from 1600x900
-#                 synthetic cameras (python -m polarbev.benchmark.training; STEP_ARGS="--quick")
+#                 synthetic cameras (python -m polarbev.benchmark.training; STEP_ARGS="--case fast_224x480")
 #   SPLAT=1       the depth-splat kernel against its index_add_ reference (python -m polarbev.benchmark.depth_splat)
 #   TRANSFORMS=1  height- vs depth-based and polar vs rectangular FPS (python -m polarbev.benchmark.view_transforms;
 #                 about 25 s per model and variant on an H100, 9 of them)

@@ -16,7 +16,7 @@ peak GPU memory per sample. :func:`synthetic_dataset` writes the dataset, whose 
 default the smallest render the input takes without upscaling (:func:`camera_size_for`);
 ``camera_size`` chooses others, e.g. nuScenes' 1600 x 900.
 
-    python -m polarbev.benchmark.training --json training.json [--camera-size 1600x900] [--quick]
+    python -m polarbev.benchmark.training --json training.json [--camera-size 1600x900] [--case fast_224x480]
 """
 
 from __future__ import annotations
@@ -279,7 +279,10 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", required=True, help="write the rows here (atomically)")
     parser.add_argument("--camera-size", type=camera_size_argument, default=None, help="e.g. 1600x900")
-    parser.add_argument("--quick", action="store_true", help="224x480 only, 10 timed steps")
+    parser.add_argument(
+        "--case", action="append", choices=TRAINING_CASES, help="a preset to time (repeatable; default: both)"
+    )
+    parser.add_argument("--steps", type=int, default=30, help="timed steps per mode (default: %(default)s)")
     parser.add_argument("--eager-only", action="store_true", help="skip the compiled step")
     parser.add_argument("--workers", type=int, default=None, help="loader processes (default: the trainer's)")
     parser.add_argument("--cache-dir", default=None, help="where the synthetic dataset goes")
@@ -287,9 +290,9 @@ def main(argv: list[str] | None = None) -> int:
     rows = training_rows(
         pick_device("auto"),
         cache_root(args.cache_dir),
-        names=TRAINING_CASES[:1] if args.quick else TRAINING_CASES,
+        names=tuple(args.case or TRAINING_CASES),
         modes=(False,) if args.eager_only else (False, True),
-        steps=10 if args.quick else 30,
+        steps=args.steps,
         camera_size=args.camera_size,
         workers=args.workers,
     )
