@@ -13,8 +13,8 @@
    instead trains the ``tiny`` preset from scratch on the train split for a fixed ``--steps``
    (600 by default; minutes on a CPU, about one on a GPU) with :func:`polarbev.training.train`,
    in a run folder of its own (``demo-runs/<settings>/<time>-<pid>``), and says when the
-   result is undertrained; its training step runs through ``torch.compile`` on CUDA devices, not on
-   the CPU, unless ``--compile/--no-compile`` says otherwise.
+   result is undertrained; its training step runs eagerly unless ``--compile`` (a few hundred
+   steps of the tiny model end before a compiled step would repay its minute or more of compiling).
 4. Val samples spread over the split are predicted and drawn in the layout of the paper's
    qualitative figures (:func:`polarbev.viz.qualitative_figure`); IoU and PQ on those samples and
    the inference frames per second (batch 1, six cameras a frame) are printed.
@@ -188,11 +188,11 @@ class TrainedModel:
 
 
 def demo_train_config(
-    dataroot: Path, run_dir: Path, device: torch.device, steps: int, compile: bool | None = None
+    dataroot: Path, run_dir: Path, device: torch.device, steps: int, compile: bool = False
 ) -> TrainConfig:
     """The TrainConfig of ``--train``: the tiny preset from scratch on the train split for ``steps``
-    steps of two samples in ``run_dir``, validated and saved once at the end; ``compile`` as
-    ``TrainConfig.compile`` (None: compiled on CUDA devices, not on the CPU)."""
+    steps of two samples in ``run_dir``, validated and saved once at the end; ``compile``: through
+    ``torch.compile`` (:class:`polarbev.training.step.TrainingStep`)."""
     from polarbev.training import TrainConfig
 
     return TrainConfig(
@@ -217,7 +217,7 @@ def demo_train_config(
 
 
 def train_demo_model(
-    dataroot: Path, runs_dir: Path, device: torch.device, steps: int, compile: bool | None = None
+    dataroot: Path, runs_dir: Path, device: torch.device, steps: int, compile: bool = False
 ) -> TrainedModel:
     """Train the tiny preset (:func:`demo_train_config`) for exactly ``steps`` steps in a new run folder
     under ``runs_dir``; prints a warning when the model comes out undertrained."""
@@ -304,7 +304,7 @@ def run_demo(
     num_samples: int = 2,
     device_name: str = "auto",
     workers: int | None = None,
-    compile: bool | None = None,
+    compile: bool = False,
 ) -> DemoResult:
     """Build or reuse the dataset, get a model, predict ``num_samples`` val samples, draw and score them.
 
@@ -318,8 +318,7 @@ def run_demo(
         num_samples: val samples to show and score.
         device_name: ``auto`` (CUDA when available), ``cpu``, ``cuda``, ``cuda:1``, ...
         workers: dataset rendering processes (default: the CPUs this process may use).
-        compile: with ``train``, run the training step through ``torch.compile``; None: on CUDA
-            devices, not on the CPU.
+        compile: with ``train``, run the training step through ``torch.compile``.
 
     Raises:
         MissingCheckpointError: ``checkpoint`` is not there (without ``train``).
@@ -414,7 +413,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--compile",
         action=argparse.BooleanOptionalAction,
         default=None,
-        help="with --train, run the training step through torch.compile (default: on CUDA devices, off on the CPU)",
+        help="with --train, run the training step through torch.compile (default: off; the demo's few hundred "
+        "steps end before compiling would pay off)",
     )
     parser.add_argument("--cache-dir", help="cache root (default: $POLARBEV_CACHE or ~/.cache/polarbev)")
     parser.add_argument("--samples", type=int, default=2, help="val samples to show and score (default: %(default)s)")
@@ -451,7 +451,7 @@ def run(args: argparse.Namespace) -> int:
         num_samples=args.samples,
         device_name=args.device,
         workers=args.workers,
-        compile=args.compile,
+        compile=bool(args.compile),
     )
     print(
         f"on {result.samples} val samples ({result.labels} labels): vehicle IoU {result.iou:.3f}, PQ {result.pq:.3f}; "

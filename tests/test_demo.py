@@ -109,8 +109,8 @@ def test_steps_needs_train_and_train_excludes_checkpoint(tmp_path, capsys):
 def test_compile_reaches_the_train_config_and_needs_train(flag, compile, tmp_path, capsys):
     args = build_parser("demo").parse_args(["demo", "--train", *flag])
     assert args.compile is compile
-    cfg = demo_train_config(tmp_path / "data", tmp_path / "run", torch.device("cpu"), 7, args.compile)
-    assert cfg.compile is compile and cfg.preset == "tiny" and cfg.steps == 7 and cfg.device == "cpu"
+    cfg = demo_train_config(tmp_path / "data", tmp_path / "run", torch.device("cpu"), 7, bool(args.compile))
+    assert cfg.compile is bool(compile) and cfg.preset == "tiny" and cfg.steps == 7 and cfg.device == "cpu"
     if flag:
         assert "--compile/--no-compile needs --train" in error_of([*demo_args(tmp_path), *flag], capsys)
 
@@ -130,7 +130,7 @@ def test_train_runs_the_given_steps_in_a_run_folder_of_its_own(tmp_path, capsys,
         assert "--steps 600 or drop --train to use the shipped checkpoint" in printed
         assert "vehicle IoU" in printed and (tmp_path / f"train{steps}.png").is_file()
     runs = sorted((tmp_path / "cache" / "demo-runs" / SPEC.key).iterdir())
-    assert compiles == [False, None], "--no-compile, then the device's default, reach train()"
+    assert compiles == [False, False], "--no-compile, then the demo's default (eager), reach train()"
     assert len(runs) == 2, "two --train runs write two run folders"
     assert sorted(load_checkpoint(run / "last.pt")["step"] for run in runs) == [1, 2]
     for run in runs:
