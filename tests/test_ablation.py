@@ -179,15 +179,18 @@ def test_compile_reaches_every_rows_train_config_but_not_its_settings(
 
 
 def test_the_training_record_keeps_the_peak_memory_per_sample() -> None:
-    training = {"step": 2, "stopped": "finished", "elapsed_s": 60.0, "peak_memory_per_sample_mib": 812.5}
-    assert training_record(training, 1.5, True) == {
+    training = {
+        "step": 2, "stopped": "finished", "elapsed_s": 60.0, "peak_memory_per_sample_mib": 812.5, "compiled": True
+    }  # fmt: skip
+    assert training_record(training, 1.5) == {
         "step": 2,
         "stopped": "finished",
         "minutes": 1.5,
         "compiled": True,
         "peak_memory_per_sample_mib": 812.5,
     }
-    assert training_record({**training, "peak_memory_per_sample_mib": None}, 1.5, False)["compiled"] is False
+    eager_on_cpu = {**training, "peak_memory_per_sample_mib": None, "compiled": False}
+    assert training_record(eager_on_cpu, 1.5)["compiled"] is False
 
 
 # -- the report ------------------------------------------------------------------------------

@@ -14,7 +14,6 @@ from polarbev.ablation.store import AblationSettings, RunFolder, differences
 from polarbev.config import preset
 from polarbev.training.config import TrainConfig
 from polarbev.training.distributed import pick_device
-from polarbev.training.step import compile_by_default
 
 Results = dict[str, dict[str, Any]]
 """Run name -> the run's ``result.json`` content."""
@@ -101,7 +100,7 @@ def stale_folders(
     return stale
 
 
-def training_record(training: dict[str, Any], trained_minutes: float, compiled: bool) -> dict[str, Any]:
+def training_record(training: dict[str, Any], trained_minutes: float) -> dict[str, Any]:
     """The ``training`` record of a run's ``result.json`` from what :func:`polarbev.training.train`
     returned: the final ``step``, why it ``stopped``, the ``minutes`` trained in all, whether the step
     was ``compiled``, and ``peak_memory_per_sample_mib`` (MiB; None on the CPU) of the last training
@@ -110,7 +109,7 @@ def training_record(training: dict[str, Any], trained_minutes: float, compiled: 
         "step": training["step"],
         "stopped": training["stopped"],
         "minutes": trained_minutes,
-        "compiled": compiled,
+        "compiled": training["compiled"],
         "peak_memory_per_sample_mib": training["peak_memory_per_sample_mib"],
     }
 
@@ -130,7 +129,6 @@ def complete_run(run: Run, folder: RunFolder, settings: AblationSettings, execut
         say(f"{tag}: skipped, finished under the same settings ({folder.path / 'result.json'})")
         return finished
     device = pick_device(execution.device, 0)
-    compiled = compile_by_default(device) if execution.compile is None else execution.compile
     trained_minutes = folder.trained_minutes(wanted)
     cfg = train_config(run, folder, settings, execution, trained_minutes)
     folder.start(wanted, trained_minutes)
@@ -155,7 +153,7 @@ def complete_run(run: Run, folder: RunFolder, settings: AblationSettings, execut
         "run": run.name,
         "folder": f"{folder.path.parent.name}/{folder.path.name}",
         "settings": wanted,
-        "training": training_record(training, trained_minutes, compiled),
+        "training": training_record(training, trained_minutes),
         "checkpoint": training["checkpoint"],
         "validation": scores,
         "params": params,

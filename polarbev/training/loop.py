@@ -374,6 +374,7 @@ class Trainer:
             "stopped": stopped,
             "elapsed_s": time.monotonic() - started,
             "peak_memory_per_sample_mib": self.peak_memory_per_sample_mib(),
+            "compiled": self.step.compiled,
             "validation": self.last_validation,
             "checkpoint": str(checkpoint) if checkpoint else None,
             "log": str(self.log.path),
@@ -473,7 +474,8 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     """Train (or resume) one run; under ``torchrun`` every process calls this.
 
     Returns the final step, why it stopped ("finished" / "time limit" / "interrupted"), the validation scores,
-    the peak GPU memory per sample (:meth:`Trainer.peak_memory_per_sample_mib`), and the paths of the
+    the peak GPU memory per sample (:meth:`Trainer.peak_memory_per_sample_mib`), whether the step was
+    ``compiled`` (:class:`polarbev.training.step.TrainingStep`), and the paths of the
     checkpoint, metrics log and curve plot (None on ranks > 0).
     """
     context = init_distributed(cfg.device)

@@ -40,7 +40,7 @@ Batch = dict[str, Any]
 
 
 def compile_by_default(device: torch.device) -> bool:
-    """Whether a run that does not choose compiles its step: on CUDA (where it is faster), not on the CPU."""
+    """Whether a run that does not choose compiles its step: on CUDA (inductor's GPU kernels), not on the CPU."""
     return device.type == "cuda"
 
 
