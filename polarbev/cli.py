@@ -69,16 +69,19 @@ def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
 
 
 def is_expected(error: BaseException) -> bool:
-    """Whether ``error`` is a user's or a file's fault rather than a bug: a ``ValueError`` (a
-    :class:`polarbev.training.CheckpointError` too), an ``OSError``, a ``FloatingPointError``, a
-    :class:`polarbev.filelock.LockedError`, or the ``KeyError`` of :func:`polarbev.config.preset`."""
-    if isinstance(error, (ValueError, OSError, FloatingPointError)):
-        return True
-    if isinstance(error, KeyError):
-        return bool(error.args) and isinstance(error.args[0], str) and error.args[0].startswith("unknown preset")
-    from polarbev.filelock import LockedError
+    """Whether ``error`` is a user's or a file's fault rather than a bug: any
+    :class:`polarbev.errors.PolarBEVError` (the package's own types), a ``ValueError``, an
+    ``OSError``, a ``FloatingPointError``, or the ``KeyError`` of :func:`polarbev.config.preset`."""
+    from polarbev.errors import PolarBEVError
 
-    return isinstance(error, LockedError)
+    if isinstance(error, (PolarBEVError, ValueError, OSError, FloatingPointError)):
+        return True
+    return (
+        isinstance(error, KeyError)
+        and bool(error.args)
+        and isinstance(error.args[0], str)
+        and error.args[0].startswith("unknown preset")
+    )
 
 
 _WORKER_ERROR = re.compile(r"^Caught \w+ in (DataLoader worker process \d+)\.\nOriginal Traceback", re.DOTALL)

@@ -38,6 +38,7 @@ import torch
 
 from polarbev import runtime
 from polarbev.benchmark.timing import synchronize
+from polarbev.errors import PolarBEVError
 from polarbev.inference import optimize
 from polarbev.metrics import IoUMetric, PanopticMetric
 from polarbev.postprocess import predict_instances
@@ -64,7 +65,7 @@ COMPLETE_MARKER = "demo-dataset.json"
 WAITING_MESSAGE = "waiting for another polarbev demo (pid {pid}) to finish writing the dataset ..."
 
 
-class MissingCheckpointError(FileNotFoundError):
+class MissingCheckpointError(PolarBEVError, FileNotFoundError):
     """The checkpoint to load is not there (e.g. a source checkout without the shipped file)."""
 
 

@@ -12,8 +12,10 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+from polarbev.errors import PolarBEVError
 
-class LockedError(RuntimeError):
+
+class LockedError(PolarBEVError, RuntimeError):
     """Another process holds the lock and the caller chose not to wait."""
 
 

@@ -13,6 +13,7 @@ from urllib.parse import urlparse
 import torch
 from efficientnet_pytorch.utils import url_map
 
+from polarbev.errors import PolarBEVError
 from polarbev.filelock import file_lock
 
 LOGGER = logging.getLogger(__name__)
@@ -28,7 +29,7 @@ RANDOM_INIT_WARNING = (
 """What an encoder built without ImageNet weights (and not for a checkpoint's weights) logs once."""
 
 
-class WeightsUnavailableError(OSError):
+class WeightsUnavailableError(PolarBEVError, OSError):
     """The published ImageNet weights are not in the cache and could not be downloaded."""
 
 

@@ -10,6 +10,7 @@ import torch
 
 from polarbev.atomic import atomic_write
 from polarbev.config import PolarBEVConfig
+from polarbev.errors import PolarBEVError
 from polarbev.model import PolarBEV
 
 FORMAT = "polarbev-checkpoint"
@@ -17,7 +18,7 @@ FORMAT_VERSION = 1
 REQUIRED_KEYS = ("format", "format_version", "config", "model", "step")
 
 
-class CheckpointError(ValueError):
+class CheckpointError(PolarBEVError, ValueError):
     """A file that is not a readable polarbev checkpoint."""
 
 
