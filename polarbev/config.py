@@ -13,6 +13,10 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any, Literal
 
+from polarbev.errors import OptionError
+from polarbev.fields import check_fields, field_types, unknown_name
+from polarbev.options import POSITIVE_FLOAT, POSITIVE_INT
+
 GridKind = Literal["polar", "rectangular"]
 VisibilityMode = Literal["mask", "keep", "ignore"]
 ViewTransform = Literal["height", "depth"]
@@ -52,13 +56,16 @@ class BEVGridConfig:
     rasterisation: Rasterisation = "paper"
 
     def __post_init__(self) -> None:
-        if self.rasterisation not in RASTERISATIONS:
-            raise ValueError(f"BEVGridConfig.rasterisation must be one of {RASTERISATIONS}, got {self.rasterisation!r}")
+        check_fields(self)
         for name, (low, high) in (("x_range", self.x_range), ("y_range", self.y_range)):
             if not high > low:
-                raise ValueError(f"BEVGridConfig.{name} must be (low, high) with high > low, got {(low, high)}")
-        if not self.resolution > 0:
-            raise ValueError(f"BEVGridConfig.resolution must be > 0 metres, got {self.resolution}")
+                raise OptionError(f"BEVGridConfig.{name} must be (low, high) metres with high > low, got {(low, high)}")
+        POSITIVE_FLOAT.check("BEVGridConfig.resolution", self.resolution)
+        if min(self.shape) < 1:
+            raise OptionError(
+                f"BEVGridConfig.resolution {self.resolution} m leaves a grid of {self.shape[0]} x {self.shape[1]} "
+                f"cells over x_range {self.x_range}, y_range {self.y_range}; expected at least one cell each way"
+            )
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -97,14 +104,11 @@ class PolarGridConfig:
     max_radius: float | None = None
 
     def __post_init__(self) -> None:
-        if self.kind not in ("polar", "rectangular"):
-            raise ValueError(f"PolarGridConfig.kind must be 'polar' or 'rectangular', got {self.kind!r}")
-        if self.num_angular < 1 or self.num_radial < 1:
-            raise ValueError(
-                f"PolarGridConfig needs num_angular >= 1 and num_radial >= 1, got {self.num_angular}, {self.num_radial}"
-            )
-        if self.max_radius is not None and not self.max_radius > 0:
-            raise ValueError(f"PolarGridConfig.max_radius must be > 0 metres or None, got {self.max_radius}")
+        check_fields(self)
+        POSITIVE_INT.check("PolarGridConfig.num_angular", self.num_angular)
+        POSITIVE_INT.check("PolarGridConfig.num_radial", self.num_radial)
+        if self.max_radius is not None:
+            POSITIVE_FLOAT.check("PolarGridConfig.max_radius", self.max_radius)
 
 
 @dataclass(frozen=True)
@@ -122,13 +126,19 @@ class ImageConfig:
     std: tuple[float, float, float] = (0.229, 0.224, 0.225)
 
     def __post_init__(self) -> None:
-        if self.height % 8 or self.width % 8 or self.height < 8 or self.width < 8:
-            raise ValueError(
-                f"ImageConfig height/width must be positive multiples of 8 (the encoder stride), "
-                f"got {self.height}x{self.width}"
-            )
+        check_fields(self)
+        for name in ("height", "width"):
+            value = getattr(self, name)
+            if value % 8 or value < 8:
+                raise OptionError(
+                    f"ImageConfig.{name} must be a positive multiple of 8 (the encoder stride), got {value}"
+                )
+        POSITIVE_INT.check("ImageConfig.original_height", self.original_height)
+        POSITIVE_INT.check("ImageConfig.original_width", self.original_width)
+        for index, value in enumerate(self.std):
+            POSITIVE_FLOAT.check(f"ImageConfig.std[{index}]", value)
         if self.resized_height < self.height:
-            raise ValueError(
+            raise OptionError(
                 f"ImageConfig: the resized image ({self.resized_width}x{self.resized_height}) is shorter than the "
                 f"crop ({self.width}x{self.height})"
             )
@@ -198,21 +208,18 @@ class ModelConfig:
     depth_bins: tuple[float, float, float] = (2.0, 50.0, 1.0)
 
     def __post_init__(self) -> None:
-        if self.feature_channels < 1 or self.num_iterations < 1 or self.num_cameras < 1:
-            raise ValueError(
-                "ModelConfig needs feature_channels, num_iterations and num_cameras >= 1, got "
-                f"{self.feature_channels}, {self.num_iterations}, {self.num_cameras}"
-            )
+        check_fields(self)
+        for name in ("feature_channels", "num_iterations", "num_cameras"):
+            POSITIVE_INT.check(f"ModelConfig.{name}", getattr(self, name))
         low, high = self.z_range
         if not (high > low and low < self.z_hypothesis < high):
-            raise ValueError(
-                f"ModelConfig needs z_range[0] < z_hypothesis < z_range[1], got {self.z_range}, {self.z_hypothesis}"
+            raise OptionError(
+                f"ModelConfig needs z_range[0] < z_hypothesis < z_range[1], got z_range {self.z_range}, "
+                f"z_hypothesis {self.z_hypothesis}"
             )
-        if self.view_transform not in ("height", "depth"):
-            raise ValueError(f"ModelConfig.view_transform must be 'height' or 'depth', got {self.view_transform!r}")
         start, stop, step = self.depth_bins
         if not (0 < start < stop and step > 0 and self.num_depth_bins >= 1):
-            raise ValueError(
+            raise OptionError(
                 f"ModelConfig.depth_bins must be (start, stop, step) metres with 0 < start < stop and step > 0, "
                 f"got {self.depth_bins}"
             )
@@ -253,25 +260,65 @@ class PolarBEVConfig:
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
+    def __post_init__(self) -> None:
+        check_fields(self)
+
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> PolarBEVConfig:
-        """Inverse of :meth:`to_dict`; unknown keys raise a ``ValueError`` naming them."""
-        parts = {"bev": BEVGridConfig, "grid": PolarGridConfig, "image": ImageConfig, "model": ModelConfig}
-        unknown = set(data) - set(parts)
-        if unknown:
-            raise ValueError(f"unknown PolarBEVConfig sections {sorted(unknown)}; expected {sorted(parts)}")
+        """Inverse of :meth:`to_dict` (lists become tuples).
+
+        Raises:
+            OptionError: an unknown section or field (the nearest names suggested), a field of the wrong
+                type, or a value out of its range; the message names the section or ``Class.field``.
+        """
+        for section in data:
+            section_class(section)
         built = {}
-        for name, part in parts.items():
-            values = dict(data.get(name, {}))
-            allowed = set(part.__dataclass_fields__)
-            extra = set(values) - allowed
-            if extra:
-                raise ValueError(
-                    f"unknown {part.__name__} fields {sorted(extra)}; expected a subset of {sorted(allowed)}"
-                )
-            values = {key: tuple(value) if isinstance(value, list) else value for key, value in values.items()}
+        for name, part in SECTIONS.items():
+            values = data.get(name, {})
+            if not isinstance(values, dict):
+                raise OptionError(f"PolarBEVConfig.{name}: expected a dict of {part.__name__} fields, got {values!r}")
+            for key in values:
+                field_type(name, key)
             built[name] = part(**values)
         return cls(**built)
+
+
+SECTIONS: dict[str, type] = {"bev": BEVGridConfig, "grid": PolarGridConfig, "image": ImageConfig, "model": ModelConfig}
+"""The sections of :class:`PolarBEVConfig` (the ``SECTION`` of ``--set SECTION.FIELD=VALUE``) and their dataclasses."""
+
+
+def section_class(section: str) -> type:
+    """The dataclass of ``section``; :class:`OptionError` naming the nearest sections for an unknown one."""
+    if section not in SECTIONS:
+        raise OptionError(unknown_name("config section", section, SECTIONS))
+    return SECTIONS[section]
+
+
+def field_type(section: str, name: str) -> Any:
+    """The declared type of field ``name`` of ``section``; :class:`OptionError` naming the nearest fields
+    for an unknown one."""
+    part = section_class(section)
+    types = field_types(part)
+    if name not in types:
+        raise OptionError(unknown_name(f"{part.__name__} field", name, types))
+    return types[name]
+
+
+def apply_overrides(config: PolarBEVConfig, overrides: dict[str, dict[str, Any]]) -> PolarBEVConfig:
+    """``config`` with ``overrides`` (``{"model": {"num_iterations": 3}}``) replacing fields section by section.
+
+    Raises:
+        OptionError: an unknown section or field, a value of the wrong type or out of its range (each
+            section's own checks), named.
+    """
+    data = config.to_dict()
+    for section, values in overrides.items():
+        section_class(section)
+        if not isinstance(values, dict):
+            raise OptionError(f"overrides of section {section!r}: expected a dict of fields, got {values!r}")
+        data[section].update(values)
+    return PolarBEVConfig.from_dict(data)
 
 
 # ---------------------------------------------------------------------------------------

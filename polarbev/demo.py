@@ -41,6 +41,7 @@ from polarbev.benchmark.timing import synchronize
 from polarbev.errors import PolarBEVError
 from polarbev.inference import optimize
 from polarbev.metrics import IoUMetric, PanopticMetric
+from polarbev.options import INPUT_PATH, OUTPUT_PATH, POSITIVE_INT, SEED, DeviceOption, Number
 from polarbev.postprocess import predict_instances
 
 if TYPE_CHECKING:
@@ -393,10 +394,14 @@ def run_demo(
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     defaults = DatasetSpec()
-    parser.add_argument("--output", default="polarbev_demo.png", help="the PNG to write (default: %(default)s)")
+    scenes = Number(int, low=2, high=10)  # one train and one val scene at least; the devkit's mini scene names
+    parser.add_argument(
+        "--output", type=OUTPUT_PATH, default="polarbev_demo.png", help="the PNG to write (default: %(default)s)"
+    )
     model = parser.add_mutually_exclusive_group()
     model.add_argument(
         "--checkpoint",
+        type=INPUT_PATH,
         help="a checkpoint of `polarbev train` to load (default: the shipped polarbev/assets/demo_tiny.pt)",
     )
     model.add_argument(
@@ -406,7 +411,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--steps",
-        type=int,
+        type=POSITIVE_INT,
         help=f"training steps of two samples with --train (default: {DEFAULT_STEPS}; fewer than "
         f"{UNDERTRAINED_STEPS} leave the model undertrained)",
     )
@@ -417,20 +422,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="with --train, run the training step through torch.compile (default: off; the demo's few hundred "
         "steps end before compiling would pay off)",
     )
-    parser.add_argument("--cache-dir", help="cache root (default: $POLARBEV_CACHE or ~/.cache/polarbev)")
-    parser.add_argument("--samples", type=int, default=2, help="val samples to show and score (default: %(default)s)")
     parser.add_argument(
-        "--scenes", type=int, default=defaults.scenes, help="synthetic scenes, 2..10 (default: %(default)s)"
+        "--cache-dir", type=OUTPUT_PATH, help="cache root (default: $POLARBEV_CACHE or ~/.cache/polarbev)"
+    )
+    parser.add_argument(
+        "--samples", type=POSITIVE_INT, default=2, help="val samples to show and score (default: %(default)s)"
+    )
+    parser.add_argument(
+        "--scenes", type=scenes, default=defaults.scenes, help="synthetic scenes, 2..10 (default: %(default)s)"
     )
     parser.add_argument(
         "--samples-per-scene",
-        type=int,
+        type=POSITIVE_INT,
         default=defaults.samples_per_scene,
         help="keyframes per scene (default: %(default)s)",
     )
-    parser.add_argument("--seed", type=int, default=defaults.seed, help="dataset seed (default: %(default)s)")
-    parser.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:1, ... (default: %(default)s)")
-    parser.add_argument("--workers", type=int, help="dataset rendering processes (default: all usable CPUs)")
+    parser.add_argument(
+        "--seed", type=SEED, default=defaults.seed, help=f"dataset seed, 0 to {SEED.high} (default: %(default)s)"
+    )
+    parser.add_argument(
+        "--device", type=DeviceOption(), default="auto", help="auto, cpu, cuda, cuda:1, ... (default: %(default)s)"
+    )
+    parser.add_argument("--workers", type=POSITIVE_INT, help="dataset rendering processes (default: all usable CPUs)")
 
 
 def run(args: argparse.Namespace) -> int:

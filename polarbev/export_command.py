@@ -10,6 +10,7 @@ from pathlib import Path
 import torch
 
 from polarbev.config import PRESETS, preset
+from polarbev.options import INPUT_PATH, OUTPUT_PATH, DeviceOption, Number
 
 LOGGER = logging.getLogger(__name__)
 
@@ -20,25 +21,44 @@ CHECK_MIN_IOU = 0.99
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from torch.onnx._constants import ONNX_MAX_OPSET
+
     from polarbev.export import DEFAULT_OPSET
 
+    opset = Number(int, low=16, high=ONNX_MAX_OPSET)  # GridSample needs 16; the newest torch.onnx writes
+
     source = parser.add_mutually_exclusive_group()
-    source.add_argument("--checkpoint", help="a checkpoint written by `polarbev train` (default: a fresh model)")
+    source.add_argument(
+        "--checkpoint", type=INPUT_PATH, help="a checkpoint written by `polarbev train` (default: a fresh model)"
+    )
     source.add_argument(
         "--preset", default="default", choices=sorted(PRESETS), help="config of a fresh model (default: %(default)s)"
     )
-    parser.add_argument("--output", default="polarbev.onnx", help="ONNX file to write (default: %(default)s)")
+    parser.add_argument(
+        "--output", type=OUTPUT_PATH, default="polarbev.onnx", help="ONNX file to write (default: %(default)s)"
+    )
     parser.add_argument(
         "--exporter", default="dynamo", choices=("dynamo", "torchscript"), help="ONNX exporter (default: %(default)s)"
     )
-    parser.add_argument("--opset", type=int, default=DEFAULT_OPSET, help="ONNX opset >= 16 (default: %(default)s)")
     parser.add_argument(
-        "--torch-export", metavar="PT2", help="also write a torch.export program (.pt2) here (default: none)"
+        "--opset",
+        type=opset,
+        default=DEFAULT_OPSET,
+        help=f"ONNX opset, {opset.low}..{opset.high} (GridSample needs 16; {opset.high} is the newest this torch.onnx "
+        "writes) (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--torch-export",
+        type=OUTPUT_PATH,
+        metavar="PT2",
+        help="also write a torch.export program (.pt2) here (default: none)",
     )
     parser.add_argument(
         "--device",
+        type=DeviceOption(allow_auto=False),
         default="cpu",
-        help="device of the torch.export trace (cuda: fused ops as custom ops) (default: %(default)s)",
+        help="device of the torch.export trace: cpu, cuda or cuda:N (cuda: fused ops as custom ops) "
+        "(default: %(default)s)",
     )
     parser.add_argument("--no-check", action="store_true", help="skip the onnxruntime-vs-PyTorch comparison")
 

@@ -62,7 +62,9 @@ def test_bench_command_on_the_cpu_writes_json_and_a_table(tmp_path, capsys):
 
 def test_bench_on_a_missing_gpu_is_a_one_line_error(capsys, monkeypatch):
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
-    assert cli.main(["bench", "--device", "cuda"]) == cli.ERROR_STATUS
+    with pytest.raises(SystemExit) as caught:  # refused as the command line is parsed
+        cli.main(["bench", "--device", "cuda"])
+    assert caught.value.code == cli.ERROR_STATUS
     assert "no CUDA device is available" in capsys.readouterr().err
 
 

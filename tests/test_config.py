@@ -42,13 +42,13 @@ def test_presets_round_trip_through_dict(name):
 
 
 def test_bad_values_are_named():
-    with pytest.raises(ValueError, match="multiples of 8"):
+    with pytest.raises(ValueError, match=r"ImageConfig\.height must be a positive multiple of 8 .*, got 100"):
         cfg.ImageConfig(height=100, width=480)
     with pytest.raises(ValueError, match="z_hypothesis"):
         cfg.ModelConfig(z_hypothesis=20.0)
     with pytest.raises(ValueError, match="kind"):
         cfg.PolarGridConfig(kind="hexagonal")
-    with pytest.raises(ValueError, match="unknown ModelConfig fields"):
+    with pytest.raises(ValueError, match="unknown ModelConfig field 'iterations'; did you mean 'num_iterations'"):
         cfg.PolarBEVConfig.from_dict({"model": {"iterations": 3}})
     with pytest.raises(KeyError, match="unknown preset"):
         cfg.preset("setting3")
@@ -58,7 +58,7 @@ def test_label_rasterisation_is_part_of_the_grid_but_not_of_its_cells():
     exact = cfg.BEVGridConfig(rasterisation="exact")
     assert cfg.SETTING2.rasterisation == cfg.PolarBEVConfig().bev.rasterisation == "paper"
     assert exact != cfg.SETTING2 and exact.same_cells(cfg.SETTING2) and not exact.same_cells(cfg.SETTING1)
-    with pytest.raises(ValueError, match=r"rasterisation must be one of \('paper', 'exact'\), got 'fiery'"):
+    with pytest.raises(ValueError, match=r"BEVGridConfig\.rasterisation: expected one of 'paper', 'exact', got 'fi"):
         cfg.BEVGridConfig(rasterisation="fiery")
     # a configuration saved before the field existed loads with the paper's convention
     saved = cfg.PolarBEVConfig().to_dict()

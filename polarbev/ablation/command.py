@@ -22,6 +22,15 @@ from typing import TYPE_CHECKING
 from polarbev.ablation.tables import ALL, TABLES
 from polarbev.config import PRESETS, PolarBEVConfig, preset, with_model
 from polarbev.model.pretrained import check_encoder_file, encoder_option, prepare_encoder_start
+from polarbev.options import (
+    INPUT_PATH,
+    NON_NEGATIVE_INT,
+    OUTPUT_PATH,
+    POSITIVE_FLOAT,
+    POSITIVE_INT,
+    SEED,
+    DeviceOption,
+)
 from polarbev.runtime import default_loader_workers
 from polarbev.training.arguments import BATCH_SIZE, add_dataset_arguments
 
@@ -40,7 +49,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("table", metavar="TABLE", help=f"the table to fill: {', '.join(TABLES)}, or {ALL} (every one)")
     add_dataset_arguments(parser)
     parser.add_argument(
-        "--output", required=True, help="folder of the reports (TABLE.md, TABLE.json) and of the runs (runs/ROW/)"
+        "--output",
+        required=True,
+        type=OUTPUT_PATH,
+        help="folder of the reports (TABLE.md, TABLE.json) and of the runs (runs/ROW/)",
     )
     parser.add_argument(
         "--rows", default=None, help="only these rows of the table(s), comma-separated, e.g. T1,T2 (default: all)"
@@ -55,6 +67,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--pretrained-encoder",
+        type=INPUT_PATH,
         metavar="{imagenet,PATH}",
         default=None,
         help="ImageNet weights of the EfficientNet encoder that every row starts from, as the paper's runs did: "
@@ -63,19 +76,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--steps",
-        type=int,
+        type=POSITIVE_INT,
         default=None,
         help="optimiser steps of every row (default with --minutes alone: 30000, the schedule of polarbev train)",
     )
     parser.add_argument(
-        "--minutes", type=float, default=None, help="wall-time bound of every row's training (default: none)"
+        "--minutes",
+        type=POSITIVE_FLOAT,
+        default=None,
+        help="wall-time bound of every row's training, in minutes (default: none)",
     )
     parser.add_argument(
-        "--batch-size", type=int, default=BATCH_SIZE, help="samples per forward pass (default: %(default)s)"
+        "--batch-size", type=POSITIVE_INT, default=BATCH_SIZE, help="samples per forward pass (default: %(default)s)"
     )
     parser.add_argument(
         "--global-batch",
-        type=int,
+        type=NON_NEGATIVE_INT,
         default=None,
         help="samples per optimiser step, by gradient accumulation; 0 = the batch size (default: as polarbev "
         "train, 16 on CUDA devices, 0 on the CPU)",
@@ -87,14 +103,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="training autocast precision (default: bf16 on CUDA devices, fp32 on the CPU)",
     )
     parser.add_argument(
-        "--seed", type=int, default=0, help="seed of the weights and the data order (default: %(default)s)"
+        "--seed",
+        type=SEED,
+        default=0,
+        help=f"seed of the weights and the data order, 0 to {SEED.high} (default: %(default)s)",
     )
     parser.add_argument(
-        "--device", default="auto", help="auto (the GPU, else the CPU), cpu, cuda, cuda:1, ... (default: %(default)s)"
+        "--device",
+        type=DeviceOption(),
+        default="auto",
+        help="auto (the GPU, else the CPU), cpu, cuda, cuda:1, ... (default: %(default)s)",
     )
     parser.add_argument(
         "--workers",
-        type=int,
+        type=NON_NEGATIVE_INT,
         default=default_loader_workers(),
         help="DataLoader worker processes; 0 loads in the main process (default: %(default)s)",
     )
@@ -105,7 +127,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="run the training step through torch.compile (default: on CUDA devices, off on the CPU)",
     )
     parser.add_argument(
-        "--max-val-samples", type=int, default=None, help="validate on the first N val samples only (default: all)"
+        "--max-val-samples",
+        type=POSITIVE_INT,
+        default=None,
+        help="validate on the first N val samples only (default: all)",
     )
     parser.add_argument(
         "--retrain",

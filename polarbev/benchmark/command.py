@@ -13,13 +13,17 @@ from polarbev.benchmark import suite
 from polarbev.benchmark.environment import environment
 from polarbev.benchmark.report import markdown, write_results
 from polarbev.demo import pick_device
+from polarbev.options import OUTPUT_PATH, DeviceOption
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--json", metavar="PATH", help="write every figure here as JSON (atomically)")
-    parser.add_argument("--markdown", metavar="PATH", help="also write the printed table here")
+    parser.add_argument("--json", type=OUTPUT_PATH, metavar="PATH", help="write every figure here as JSON (atomically)")
+    parser.add_argument("--markdown", type=OUTPUT_PATH, metavar="PATH", help="also write the printed table here")
     parser.add_argument(
-        "--device", default="auto", help="auto (CUDA when available), cuda, cuda:1 or cpu (default: %(default)s)"
+        "--device",
+        type=DeviceOption(),
+        default="auto",
+        help="auto (CUDA when available), cuda, cuda:1 or cpu (default: %(default)s)",
     )
     parser.add_argument(
         "--quick", action="store_true", help="only 224x480 T=2 at batch 1 (and the tiny preset on the CPU)"
@@ -30,7 +34,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-training", action="store_true", help="skip the training-step rate")
     parser.add_argument("--no-cpu", action="store_true", help="skip the CPU section")
     parser.add_argument(
-        "--cache-dir", help="where the synthetic dataset of the training rate goes (default: the polarbev cache)"
+        "--cache-dir",
+        type=OUTPUT_PATH,
+        help="where the synthetic dataset of the training rate goes (default: the polarbev cache)",
     )
 
 

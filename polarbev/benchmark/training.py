@@ -36,6 +36,7 @@ from polarbev.atomic import atomic_write_text
 from polarbev.benchmark.timing import synchronize
 from polarbev.config import ImageConfig, PolarBEVConfig, preset
 from polarbev.data.synthetic.writer import VERSION
+from polarbev.options import NON_NEGATIVE_INT, OUTPUT_PATH, POSITIVE_INT, Number
 from polarbev.runtime import available_cpus, default_loader_workers
 from polarbev.training.config import TrainConfig
 from polarbev.training.distributed import init_distributed
@@ -264,12 +265,21 @@ def format_training_row(row: dict[str, Any]) -> str:
     )
 
 
+CAMERA_PIXELS = Number(int, low=16)
+"""Camera image widths and heights the synthetic writer renders."""
+
+
 def camera_size_argument(text: str) -> tuple[int, int]:
-    """``1600x900`` -> (1600, 900)."""
+    """``1600x900`` -> (1600, 900), each side at least 16 pixels."""
     width, separator, height = text.partition("x")
-    if not separator or not width.isdigit() or not height.isdigit():
-        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT, e.g. 1600x900, got {text!r}")
-    return int(width), int(height)
+    try:
+        if not separator:
+            raise ValueError
+        return CAMERA_PIXELS.parse(width), CAMERA_PIXELS.parse(height)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected WIDTHxHEIGHT, each {CAMERA_PIXELS.expected} (pixels), e.g. 1600x900, got {text!r}"
+        ) from None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -277,15 +287,17 @@ def main(argv: list[str] | None = None) -> int:
     from polarbev.demo import cache_root, pick_device
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--json", required=True, help="write the rows here (atomically)")
+    parser.add_argument("--json", required=True, type=OUTPUT_PATH, help="write the rows here (atomically)")
     parser.add_argument("--camera-size", type=camera_size_argument, default=None, help="e.g. 1600x900")
     parser.add_argument(
         "--case", action="append", choices=TRAINING_CASES, help="a preset to time (repeatable; default: both)"
     )
-    parser.add_argument("--steps", type=int, default=30, help="timed steps per mode (default: %(default)s)")
+    parser.add_argument("--steps", type=POSITIVE_INT, default=30, help="timed steps per mode (default: %(default)s)")
     parser.add_argument("--eager-only", action="store_true", help="skip the compiled step")
-    parser.add_argument("--workers", type=int, default=None, help="loader processes (default: the trainer's)")
-    parser.add_argument("--cache-dir", default=None, help="where the synthetic dataset goes")
+    parser.add_argument(
+        "--workers", type=NON_NEGATIVE_INT, default=None, help="loader processes (default: the trainer's)"
+    )
+    parser.add_argument("--cache-dir", type=OUTPUT_PATH, default=None, help="where the synthetic dataset goes")
     args = parser.parse_args(argv)
     rows = training_rows(
         pick_device("auto"),

@@ -7,6 +7,7 @@ import argparse
 import json
 
 from polarbev.config import SETTING1, SETTING2, ImageConfig
+from polarbev.options import INPUT_PATH, NON_NEGATIVE_INT, OUTPUT_PATH, POSITIVE_INT
 from polarbev.runtime import available_cpus
 
 LABEL_SETS = {"setting2 mask": (SETTING2, "mask"), "setting1 keep": (SETTING1, "keep")}
@@ -15,16 +16,27 @@ second grid (setting 1, all vehicles)."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("root", help="a nuScenes-format dataroot (e.g. written by `polarbev synthetic`)")
+    parser.add_argument(
+        "root", type=INPUT_PATH, help="a nuScenes-format dataroot (e.g. written by `polarbev synthetic`)"
+    )
     parser.add_argument("--version", default="v1.0-mini", help="dataset version folder (default: %(default)s)")
     parser.add_argument("--split", default="train", help="split to read (default: %(default)s)")
     parser.add_argument(
-        "--workers", type=int, default=available_cpus(), help="loader processes (default: %(default)s, the cores)"
+        "--workers",
+        type=NON_NEGATIVE_INT,
+        default=available_cpus(),
+        help="loader processes (default: %(default)s, the cores)",
     )
-    parser.add_argument("--batch-size", type=int, default=8, help="samples per batch (default: %(default)s)")
-    parser.add_argument("--batches", type=int, default=4, help="batches timed after one warm-up (default: %(default)s)")
-    parser.add_argument("--samples", type=int, default=8, help="samples timed part by part (default: %(default)s)")
-    parser.add_argument("--json", metavar="PATH", help="also write the report here as JSON (atomically)")
+    parser.add_argument("--batch-size", type=POSITIVE_INT, default=8, help="samples per batch (default: %(default)s)")
+    parser.add_argument(
+        "--batches", type=POSITIVE_INT, default=4, help="batches timed after one warm-up (default: %(default)s)"
+    )
+    parser.add_argument(
+        "--samples", type=POSITIVE_INT, default=8, help="samples timed part by part (default: %(default)s)"
+    )
+    parser.add_argument(
+        "--json", type=OUTPUT_PATH, metavar="PATH", help="also write the report here as JSON (atomically)"
+    )
 
 
 def run(args: argparse.Namespace) -> int:

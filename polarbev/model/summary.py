@@ -10,6 +10,7 @@ from torch import nn
 
 from polarbev.config import PRESETS, preset, with_iterations
 from polarbev.model.polarbev import PolarBEV
+from polarbev.options import POSITIVE_INT
 
 
 def parameter_breakdown(model: nn.Module) -> dict[str, int]:
@@ -32,10 +33,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--preset", default="default", choices=sorted(PRESETS), help="configuration preset (default: %(default)s)"
     )
     parser.add_argument(
-        "--iterations", type=int, default=None, help="override the number of iterations T (default: the preset's)"
+        "--iterations",
+        type=POSITIVE_INT,
+        default=None,
+        help="override the number of iterations T (default: the preset's)",
     )
     parser.add_argument(
-        "--cameras", type=int, default=None, help="override the number of cameras (default: the preset's)"
+        "--cameras", type=POSITIVE_INT, default=None, help="override the number of cameras (default: the preset's)"
     )
 
 

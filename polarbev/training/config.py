@@ -5,7 +5,10 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
 
-from polarbev.config import VisibilityMode
+from polarbev.config import PRESETS, VisibilityMode, apply_overrides, preset
+from polarbev.errors import OptionError
+from polarbev.fields import check_fields, unknown_name
+from polarbev.options import NON_NEGATIVE_FLOAT, NON_NEGATIVE_INT, POSITIVE_FLOAT, POSITIVE_INT, SEED, check_device_name
 from polarbev.runtime import default_loader_workers
 
 Precision = Literal["fp32", "bf16", "fp16"]
@@ -83,11 +86,31 @@ class TrainConfig:
     progress: bool = True
 
     def __post_init__(self) -> None:
-        if self.precision not in ("fp32", "bf16", "fp16"):
-            raise ValueError(f"precision must be fp32, bf16 or fp16, got {self.precision!r}")
-        for name in ("steps", "batch_size", "log_every", "val_every", "checkpoint_every"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
+        """Check every field: its type, its range (:data:`RANGES`), the preset and its overrides, the device.
+
+        Raises:
+            OptionError: a field of the wrong type or out of its range; the message names ``TrainConfig.FIELD``.
+        """
+        check_fields(self)
+        for name, number in RANGES.items():
+            value = getattr(self, name)
+            if value is not None:
+                number.check(f"TrainConfig.{name}", value)
+        for name in ("dataroot", "output_dir", "version", "train_split", "val_split"):
+            if not getattr(self, name):
+                raise OptionError(f"TrainConfig.{name}: expected a non-empty string, got ''")
+        if self.global_batch is not None and self.global_batch % self.batch_size:
+            raise OptionError(
+                f"TrainConfig.global_batch: expected a multiple of batch_size {self.batch_size}, "
+                f"got {self.global_batch}"
+            )
+        try:
+            check_device_name(self.device)
+        except ValueError as error:
+            raise OptionError(f"TrainConfig.device: {error}") from None
+        if self.preset not in PRESETS:
+            raise OptionError(f"TrainConfig.preset: {unknown_name('preset', self.preset, PRESETS)}")
+        apply_overrides(preset(self.preset), self.overrides)
 
     def accumulation_steps(self, world_size: int) -> int:
         """Forward/backward passes per optimiser step so that one step sees ``global_batch`` samples."""
@@ -102,3 +125,22 @@ class TrainConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+
+RANGES = {
+    "steps": POSITIVE_INT,
+    "batch_size": POSITIVE_INT,
+    "global_batch": POSITIVE_INT,
+    "max_lr": POSITIVE_FLOAT,
+    "weight_decay": NON_NEGATIVE_FLOAT,
+    "grad_clip": POSITIVE_FLOAT,
+    "num_workers": NON_NEGATIVE_INT,
+    "log_every": POSITIVE_INT,
+    "val_every": POSITIVE_INT,
+    "checkpoint_every": POSITIVE_INT,
+    "max_minutes": NON_NEGATIVE_FLOAT,
+    "max_val_samples": POSITIVE_INT,
+    "seed": SEED,
+}
+"""The range of each numeric TrainConfig field (None, where a field may be None, means no value and is not checked).
+``max_minutes`` 0 stops a run at its first step (what a resumed ablation row has left of a spent time bound)."""

@@ -10,6 +10,7 @@ from pathlib import Path
 from polarbev.atomic import atomic_write_text
 from polarbev.config import RASTERISATIONS
 from polarbev.data.versions import resolve_version
+from polarbev.options import INPUT_PATH, OUTPUT_PATH, POSITIVE_INT
 from polarbev.training.arguments import add_data_arguments
 from polarbev.training.checkpoint import load_model
 from polarbev.training.data import evaluation_batches
@@ -19,11 +20,16 @@ from polarbev.training.evaluation import evaluate, evaluation_label_sets, format
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_data_arguments(parser)
-    parser.add_argument("--checkpoint", required=True, help="a checkpoint written by polarbev train")
+    parser.add_argument("--checkpoint", required=True, type=INPUT_PATH, help="a checkpoint written by polarbev train")
     parser.add_argument("--split", default="val", help="split to score (default: %(default)s)")
-    parser.add_argument("--max-samples", type=int, default=None, help="score the first N samples only (default: all)")
     parser.add_argument(
-        "--output", default=None, help="JSON file for the scores (default: CHECKPOINT with suffix .eval.json)"
+        "--max-samples", type=POSITIVE_INT, default=None, help="score the first N samples only (default: all)"
+    )
+    parser.add_argument(
+        "--output",
+        type=OUTPUT_PATH,
+        default=None,
+        help="JSON file for the scores (default: CHECKPOINT with suffix .eval.json)",
     )
     parser.add_argument(
         "--labels",

@@ -17,7 +17,7 @@ from torch.utils.data import DataLoader
 from tqdm.auto import tqdm
 
 from polarbev.atomic import remove_stale_temporaries
-from polarbev.config import PolarBEVConfig, preset
+from polarbev.config import PolarBEVConfig, apply_overrides, preset
 from polarbev.filelock import LockedError, file_lock
 from polarbev.losses import PolarBEVLoss
 from polarbev.model import PolarBEV
@@ -42,13 +42,9 @@ PLOTTED_TRAINING_KEYS = ("total", "segmentation", "centerness", "offset", "lr", 
 
 
 def build_model_config(cfg: TrainConfig) -> PolarBEVConfig:
-    """The preset named by ``cfg.preset`` with ``cfg.overrides`` applied section by section."""
-    data = preset(cfg.preset).to_dict()
-    for section, values in cfg.overrides.items():
-        if section not in data:
-            raise ValueError(f"unknown config section {section!r} in overrides; expected one of {sorted(data)}")
-        data[section].update(values)
-    return PolarBEVConfig.from_dict(data)
+    """The preset named by ``cfg.preset`` with ``cfg.overrides`` applied section by section
+    (:func:`polarbev.config.apply_overrides`)."""
+    return apply_overrides(preset(cfg.preset), cfg.overrides)
 
 
 @dataclass

@@ -12,7 +12,16 @@ from typing import Any
 from polarbev.config import PRESETS, preset
 from polarbev.data.versions import resolve_version
 from polarbev.model.pretrained import encoder_option, prepare_encoder_start
-from polarbev.training.arguments import add_data_arguments, format_overrides, parse_overrides
+from polarbev.options import (
+    INPUT_PATH,
+    NON_NEGATIVE_FLOAT,
+    NON_NEGATIVE_INT,
+    OUTPUT_PATH,
+    POSITIVE_FLOAT,
+    POSITIVE_INT,
+    SEED,
+)
+from polarbev.training.arguments import add_data_arguments, format_overrides, override_item, parse_overrides
 from polarbev.training.config import RESUME_FIXED_FIELDS, TrainConfig
 
 DEFAULTS: dict[str, Any] = {
@@ -50,7 +59,9 @@ _UNSET = object()
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_data_arguments(parser)
-    parser.add_argument("--output-dir", required=True, help="checkpoints, metrics.jsonl and training_curves.png")
+    parser.add_argument(
+        "--output-dir", required=True, type=OUTPUT_PATH, help="checkpoints, metrics.jsonl and training_curves.png"
+    )
     parser.add_argument("--train-split", help=f"split to train on (default: {DEFAULTS['train_split']})")
     parser.add_argument(
         "--val-split", default=DEFAULTS["val_split"], help="split to validate on (default: %(default)s)"
@@ -64,12 +75,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--set",
         dest="overrides",
         action="append",
+        type=override_item,
         metavar="SECTION.FIELD=VALUE",
-        help="override a preset field, e.g. --set model.num_iterations=3 (repeatable; default: none)",
+        help="override a preset field, e.g. --set model.num_iterations=3, model.ring_conv=false, "
+        "bev.x_range=-30,30; each value is parsed into the field's type (repeatable; default: none)",
     )
     parser.add_argument(
         "--pretrained-encoder",
         dest=ENCODER,
+        type=INPUT_PATH,
         metavar="{imagenet,PATH}",
         help="ImageNet weights the EfficientNet encoder starts from: imagenet (efficientnet-pytorch's published "
         "file, downloaded once into the torch hub cache) or a local state dict; sets model.pretrained_encoder "
@@ -81,48 +95,61 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="training labels: drop (mask), keep, or ignore vehicles of visibility 1 "
         f"(default: {DEFAULTS['visibility']})",
     )
-    parser.add_argument("--steps", type=int, help=f"optimiser steps (default: {DEFAULTS['steps']})")
+    parser.add_argument("--steps", type=POSITIVE_INT, help=f"optimiser steps (default: {DEFAULTS['steps']})")
     parser.add_argument(
         "--global-batch",
-        type=int,
+        type=NON_NEGATIVE_INT,
         help=f"samples per optimiser step over all processes, by gradient accumulation; 0 = no accumulation "
         f"(batch size x processes) (default: {CUDA_GLOBAL_BATCH}, the paper's, on CUDA devices; 0 on the CPU)",
     )
-    parser.add_argument("--max-lr", type=float, help=f"peak one-cycle learning rate (default: {DEFAULTS['max_lr']})")
-    parser.add_argument("--weight-decay", type=float, help=f"AdamW weight decay (default: {DEFAULTS['weight_decay']})")
+    parser.add_argument(
+        "--max-lr", type=POSITIVE_FLOAT, help=f"peak one-cycle learning rate, > 0 (default: {DEFAULTS['max_lr']})"
+    )
+    parser.add_argument(
+        "--weight-decay",
+        type=NON_NEGATIVE_FLOAT,
+        help=f"AdamW weight decay, >= 0 (default: {DEFAULTS['weight_decay']})",
+    )
     parser.add_argument(
         "--grad-clip",
-        type=float,
-        help=f"gradient norm clipping threshold (default: {DEFAULTS['grad_clip']})",
+        type=POSITIVE_FLOAT,
+        help=f"gradient norm clipping threshold, > 0 (default: {DEFAULTS['grad_clip']})",
     )
     parser.add_argument(
         "--log-every",
-        type=int,
+        type=POSITIVE_INT,
         default=DEFAULTS["log_every"],
         help="steps between metrics.jsonl rows, and loss checks for NaN/inf (default: %(default)s)",
     )
     parser.add_argument(
-        "--val-every", type=int, default=DEFAULTS["val_every"], help="steps between validations (default: %(default)s)"
+        "--val-every",
+        type=POSITIVE_INT,
+        default=DEFAULTS["val_every"],
+        help="steps between validations (default: %(default)s)",
     )
     parser.add_argument(
         "--checkpoint-every",
-        type=int,
+        type=POSITIVE_INT,
         default=DEFAULTS["checkpoint_every"],
         help="steps between writes of OUTPUT_DIR/last.pt (default: %(default)s)",
     )
     parser.add_argument(
-        "--max-val-samples", type=int, default=None, help="validate on the first N samples only (default: all)"
+        "--max-val-samples", type=POSITIVE_INT, default=None, help="validate on the first N samples only (default: all)"
     )
     parser.add_argument(
-        "--max-minutes", type=float, default=None, help="stop and save after this wall time (default: no limit)"
+        "--max-minutes",
+        type=POSITIVE_FLOAT,
+        default=None,
+        help="stop and save after this wall time, in minutes (default: no limit)",
     )
     parser.add_argument(
         "--seed",
-        type=int,
-        help=f"seed of the weights and the data order (default: {DEFAULTS['seed']})",
+        type=SEED,
+        help=f"seed of the weights and the data order, 0 to {SEED.high} (default: {DEFAULTS['seed']})",
     )
     parser.add_argument(
         "--resume",
+        type=INPUT_PATH,
         default=None,
         metavar="CHECKPOINT",
         help="checkpoint to continue from exactly; options left out that fix the run (preset, --set, batch sizes, "
