@@ -35,6 +35,7 @@ from torch import nn
 
 from polarbev.config import PolarBEVConfig
 from polarbev.geometry import ring_rig_lidar2img
+from polarbev.inference.agreement import vehicle_iou
 from polarbev.model import PolarBEV
 from polarbev.model.normalization import normalize_images, pixel_statistics
 from polarbev.model.validation import check_inputs
@@ -240,14 +241,6 @@ def _as_array(value: Any) -> np.ndarray:
     return value.detach().cpu().numpy() if isinstance(value, torch.Tensor) else np.asarray(value)
 
 
-def segmentation_iou(first: np.ndarray, second: np.ndarray) -> float:
-    """IoU of the vehicle class between the argmax maps of two (B, 2, X, Y) logit arrays (1.0 when
-    both predict no vehicle)."""
-    a, b = first.argmax(axis=1) == 1, second.argmax(axis=1) == 1
-    union = np.logical_or(a, b).sum()
-    return float(np.logical_and(a, b).sum() / union) if union else 1.0
-
-
 @torch.no_grad()
 def compare_onnx(
     model: PolarBEV, runner: OnnxPolarBEV, images: torch.Tensor, lidar2img: torch.Tensor
@@ -255,8 +248,10 @@ def compare_onnx(
     """Run PyTorch (reference backend) and onnxruntime on the same inputs.
 
     Returns ``max_abs_<output>`` for each output (same units as the outputs: logits, cells,
-    centerness) and ``segmentation_iou`` between the two argmax maps. The model runs in eval mode
-    and gets its training flag back afterwards.
+    centerness), ``mean_abs_segmentation``, and ``segmentation_iou`` between the two argmax maps over
+    the ``vehicle_samples`` samples in which PyTorch finds vehicles (None when it finds none, see
+    :func:`polarbev.inference.agreement.vehicle_iou`). The model runs in eval mode and gets its
+    training flag back afterwards.
     """
     training = model.training
     with set_backend("reference"):
@@ -267,7 +262,9 @@ def compare_onnx(
         f"max_abs_{name}": float(np.abs(got[name] - value.float().cpu().numpy()).max())
         for name, value in zip(OUTPUT_NAMES, expected, strict=True)
     }
-    report["segmentation_iou"] = segmentation_iou(got["segmentation"], expected[0].float().cpu().numpy())
+    logits = expected[0].float().cpu()
+    report["mean_abs_segmentation"] = float(np.abs(got["segmentation"] - logits.numpy()).mean())
+    report["segmentation_iou"], report["vehicle_samples"] = vehicle_iou(logits, torch.from_numpy(got["segmentation"]))
     return report
 
 

@@ -82,6 +82,7 @@ def run(args: argparse.Namespace) -> int:
         export_program,
         input_shapes,
     )
+    from polarbev.inference.agreement import describe
 
     if args.checkpoint:
         from polarbev.training import load_model
@@ -101,8 +102,9 @@ def run(args: argparse.Namespace) -> int:
         stage("checking onnxruntime against PyTorch (batch 3)")
         report = compare_onnx(model, OnnxPolarBEV(path), *example_inputs(model.config, batch=3, seed=1))
         worst = max(value for key, value in report.items() if key.startswith("max_abs_"))
-        print("onnxruntime vs PyTorch (batch 3): " + ", ".join(f"{key} {value:.3g}" for key, value in report.items()))
-        if worst > CHECK_ATOL or report["segmentation_iou"] < CHECK_MIN_IOU:
+        print("onnxruntime vs PyTorch (batch 3): " + describe(report, digits=3))
+        iou = report["segmentation_iou"]  # None: PyTorch finds no vehicle, the logit differences alone decide
+        if worst > CHECK_ATOL or (iou is not None and iou < CHECK_MIN_IOU):
             print(f"check FAILED: need max abs difference <= {CHECK_ATOL} and IoU >= {CHECK_MIN_IOU}")
             status = 1
     if args.torch_export:

@@ -38,7 +38,7 @@ def check_against_pytorch(model, runner, batches):
         report = compare_onnx(model, runner, images, lidar2img)
         print(batch, report)
         assert max(value for key, value in report.items() if key.startswith("max_abs")) < MAX_ABS_DIFF
-        assert report["segmentation_iou"] >= 0.99
+        assert report["vehicle_samples"] == batch and report["segmentation_iou"] >= 0.99, report
         vehicles = runner(images, lidar2img)["segmentation"].argmax(1).mean()
         assert 0.05 < vehicles < 0.95, "the check must compare non-trivial maps"
 

@@ -104,6 +104,14 @@ def test_merged_heads_refuse_unfolded_heads():
         MergedHeads(Heads(8, circular=True))
 
 
+def assert_vehicle_maps_agree(scores: dict) -> None:
+    """The vehicle IoU is >= 0.99 where the eager model finds vehicles, and not reported where it finds none."""
+    if scores["vehicle_samples"] == 0:
+        assert scores["vehicle_iou"] is None, scores
+    else:
+        assert scores["vehicle_iou"] >= 0.99, scores
+
+
 @pytest.mark.parametrize("config_name", ["tiny", "no_auxiliary_heads"])
 def test_cpu_engine_equals_the_eager_model(config_name):
     generator, seed = fresh_generator()
@@ -123,7 +131,7 @@ def test_cpu_engine_equals_the_eager_model(config_name):
     assert outputs["auxiliary"] == []
     assert engine.folded_batchnorms == sum(isinstance(module, nn.BatchNorm2d) for module in model.modules())
     assert engine.unfolded_batchnorms == 0
-    assert agreement(expected, outputs)["vehicle_iou"] >= 0.99
+    assert_vehicle_maps_agree(agreement(expected, outputs))
     # the model given is untouched: same weights, same BatchNorms
     assert all(torch.equal(value, model.state_dict()[key]) for key, value in state.items())
     assert sum(isinstance(module, nn.BatchNorm2d) for module in model.modules()) > 0
@@ -201,7 +209,7 @@ def check_gpu_engine_fp32():
     outputs = engine(images, lidar2img)
     for name in ("segmentation", "offset", "centerness", "heights"):
         torch.testing.assert_close(outputs[name], expected[name], rtol=2e-3, atol=2e-3, msg=f"{name} seed={seed}")
-    assert agreement(expected, outputs)["vehicle_iou"] >= 0.99
+    assert_vehicle_maps_agree(agreement(expected, outputs))
     pair = torch.cat([images, images.flip(-1)]), torch.cat([lidar2img, lidar2img])
     with torch.no_grad():
         expected_pair = model(*pair)
@@ -237,7 +245,7 @@ def test_gpu_half_precision_engine_keeps_the_trained_models_vehicle_map(dtype):
     outputs = optimize(trained, images, lidar2img, dtype=dtype)(images, lidar2img)
     assert outputs["segmentation"].dtype == dtype
     scores = agreement(expected, outputs)
-    assert scores["vehicle_iou"] >= 0.99, scores
+    assert scores["vehicle_samples"] == 1 and scores["vehicle_iou"] >= 0.99, scores
     assert scores["max_height_difference"] <= 0.05, scores
 
 

@@ -7,6 +7,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from polarbev.atomic import atomic_write_text
+from polarbev.inference.agreement import describe
 
 
 def _rate_table(rows: list[dict], unit: str) -> list[str]:
@@ -51,10 +52,6 @@ def _training_table(rows: list[dict]) -> list[str]:
     return lines
 
 
-def _scores(scores: dict[str, float]) -> str:
-    return ", ".join(f"{key} {value:.4g}" for key, value in scores.items())
-
-
 def markdown(results: dict) -> str:
     """The whole run as markdown: environment, frame rates, throughput, stages, agreement,
     training rate, CPU section, profile."""
@@ -75,7 +72,7 @@ def markdown(results: dict) -> str:
     if results.get("agreement"):
         lines += ["", "## The engine against the eager fp32 model", ""]
         for sample, engines in results["agreement"].items():
-            lines += [f"- {sample}:", *(f"  - {engine}: {_scores(scores)}" for engine, scores in engines.items())]
+            lines += [f"- {sample}:", *(f"  - {engine}: {describe(scores)}" for engine, scores in engines.items())]
     if results.get("training"):
         lines += ["", "## Training step (the trainer's own: fused AdamW, schedule, metrics on the device)", ""]
         lines += _training_table(results["training"])
