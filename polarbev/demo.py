@@ -102,7 +102,9 @@ def ensure_dataset(root: Path, spec: DatasetSpec, workers: int, progress: bool =
     The check, the deletion of an incomplete folder (an interrupted run), the writing and the
     completion marker all happen under the lock file ``root/synthetic-demo/<spec.key>.lock``: a
     concurrent demo waits for the writer, then reuses the dataset. A complete folder is never
-    deleted, so the dataset may be read without the lock.
+    deleted, so the dataset may be read without the lock. A writer stopped by Ctrl-C, SIGTERM or a
+    dead worker leaves no dataset folder (:func:`polarbev.data.synthetic.write_synthetic_dataset`)
+    and releases the lock; a demo waiting for it then writes the dataset itself.
     """
     from polarbev.atomic import atomic_write_text
     from polarbev.data.synthetic import write_synthetic_dataset
@@ -116,6 +118,7 @@ def ensure_dataset(root: Path, spec: DatasetSpec, workers: int, progress: bool =
             print(f"reusing the synthetic dataset in {dataroot}")
             return dataroot
         if dataroot.exists():
+            print(f"removing the incomplete synthetic dataset in {dataroot} (its writer did not finish)")
             shutil.rmtree(dataroot)
         print(
             f"writing a synthetic nuScenes-format dataset ({spec.scenes} scenes x {spec.samples_per_scene}) "

@@ -12,8 +12,8 @@ Scene names are the devkit's mini-split names, so ``create_splits_scenes()["mini
 from __future__ import annotations
 
 import math
-import multiprocessing
 import sys
+from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -31,7 +31,10 @@ from polarbev.data.synthetic.lidar import lidar_sweep
 from polarbev.data.synthetic.render import Rendered, SceneMesh, View, pose_mesh, render_view, texture_from_world
 from polarbev.data.synthetic.rig import LIDAR_ROTATION, LIDAR_TRANSLATION, RIG, CameraSpec
 from polarbev.data.synthetic.scene import ScenePlan, plan_scene
+from polarbev.data.synthetic.staging import discard, new_staging_folder, publish
 from polarbev.data.synthetic.tables import Tokens, linked, static_tables, visibility_token, write_tables
+from polarbev.data.synthetic.workers import WorkerPool, sigterm_as_exit, stop_signals_deferred
+from polarbev.errors import WorkerError
 
 VERSION = "v1.0-mini"
 ANNOTATION_RADIUS = 75.0
@@ -126,6 +129,22 @@ class _Chunk:
     height: int
     map_file: str | None
 
+    def description(self) -> str:
+        """What the chunk writes, for error messages: ``scene-0061 samples 0..4``."""
+        return f"{self.plan.name} samples {self.samples[0]}..{self.samples[-1]}"
+
+
+def _write_image(path: Path, image: np.ndarray, parameters: tuple[int, ...] = ()) -> None:
+    """Encode ``image`` ((H, W) or (H, W, 3) BGR uint8) in the format of ``path``'s suffix and write it.
+
+    ``cv2.imwrite`` only returns False when it cannot write (a full disk, a missing folder);
+    Python's own write raises the ``OSError`` that names the file and the reason.
+    """
+    encoded, data = cv2.imencode(path.suffix, image, list(parameters))
+    if not encoded:
+        raise ValueError(f"OpenCV could not encode a {image.shape} {image.dtype} image as {path.suffix} for {path}")
+    path.write_bytes(data.tobytes())
+
 
 def _run_chunk(chunk: _Chunk) -> list[tuple[int, int, np.ndarray, np.ndarray]]:
     """Render, write images, lidar and (for the first chunk of a scene) the map; return per sample
@@ -133,7 +152,7 @@ def _run_chunk(chunk: _Chunk) -> list[tuple[int, int, np.ndarray, np.ndarray]]:
     cv2.setNumThreads(1)
     plan, root = chunk.plan, Path(chunk.root)
     if chunk.map_file is not None:
-        cv2.imwrite(str(root / chunk.map_file), drivable_mask(plan))
+        _write_image(root / chunk.map_file, drivable_mask(plan))
     texture, mesh = ground_texture(plan), SceneMesh.build(plan)
     sizes = np.array([obj.size for obj in plan.objects])
     annotated = np.array([obj.annotated for obj in plan.objects])
@@ -142,7 +161,9 @@ def _run_chunk(chunk: _Chunk) -> list[tuple[int, int, np.ndarray, np.ndarray]]:
         renders = render_sample(plan, mesh, texture, sample, chunk.width, chunk.height)
         for shot, rendered in zip(camera_shots(plan, sample, chunk.width, chunk.height), renders, strict=True):
             path = root / file_name(plan, shot.spec.channel, shot.timestamp)
-            cv2.imwrite(str(path), rendered.image[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+            _write_image(
+                path, np.ascontiguousarray(rendered.image[..., ::-1]), (cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY)
+            )
         fraction = visible_fractions(renders, len(plan.objects))
         centres, yaws = plan.object_boxes(plan.seconds(plan.sample_time_us(sample)))
         rng = np.random.default_rng([plan.seed, plan.index, sample, 2])
@@ -324,14 +345,25 @@ def write_synthetic_dataset(
 ) -> Path:
     """Write a synthetic ``v1.0-mini`` dataset under ``root`` and return ``root``.
 
+    Everything is written into ``root/.polarbev-partial-<pid>`` first and moved into ``root`` once
+    complete (:mod:`polarbev.data.synthetic.staging`), replacing files of the same names. Ctrl-C,
+    SIGTERM, a dead worker or any error stops the writer at once, kills its workers and removes
+    the partial copy: ``root`` is left as it was (absent, if it was). After SIGTERM the exception is
+    ``SystemExit(143)``.
+
     Args:
         root: the dataroot to create (``root/v1.0-mini/*.json``, ``root/samples/<channel>/``, ``root/maps/``).
         num_scenes: 1..10 (the devkit's mini-split scene names; see :func:`scene_names`).
         samples_per_scene: keyframes per scene (2 Hz).
-        seed: fixes every random choice; the same arguments give byte-identical tables and images.
+        seed: fixes every random choice; the same arguments give byte-identical tables and images,
+            whatever the number of workers.
         image_size: (width, height) of the camera images; intrinsics scale with the width.
         workers: processes rendering in parallel (1 = in this process).
         progress: show a tqdm progress bar on stderr.
+
+    Raises:
+        WorkerError: a worker process died (killed, e.g. by the out-of-memory killer); the message
+            names its pid, the signal and the scene and samples it was writing.
     """
     width, height = (int(v) for v in image_size)
     if width < 16 or height < 16:
@@ -340,13 +372,36 @@ def write_synthetic_dataset(
         raise ValueError(f"samples_per_scene and workers must be >= 1, got {samples_per_scene}, {workers}")
     root = Path(root)
     plans = [plan_scene(i, name, samples_per_scene, seed) for i, name in enumerate(scene_names(num_scenes))]
-    tokens = Tokens(seed)
+    created = not root.exists()
+    with sigterm_as_exit():
+        staging = new_staging_folder(root)
+        try:
+            _write_dataset(staging, plans, Tokens(seed), (width, height), workers, progress)
+        except BaseException as error:
+            with stop_signals_deferred():
+                discard(staging, root, remove_root=created)
+            untouched = f"nothing was written to {root}"
+            if isinstance(error, WorkerError):
+                raise WorkerError(f"{error}; {untouched}") from error
+            if isinstance(error, (KeyboardInterrupt, SystemExit)):
+                print(f"stopped writing the synthetic dataset: {untouched}", file=sys.stderr, flush=True)
+            raise
+        with stop_signals_deferred():
+            publish(staging, root, VERSION)
+    return root
+
+
+def _write_dataset(
+    root: Path, plans: list[ScenePlan], tokens: Tokens, image_size: tuple[int, int], workers: int, progress: bool
+) -> None:
+    """Render and write the samples of ``plans`` (in ``workers`` processes) and then the tables, under ``root``."""
+    width, height = image_size
+    samples_per_scene = plans[0].num_samples
     for channel in (*(spec.channel for spec in RIG), LIDAR_CHANNEL):
         (root / "samples" / channel).mkdir(parents=True, exist_ok=True)
     (root / "maps").mkdir(parents=True, exist_ok=True)
     map_files = {plan.index: f"maps/{tokens('map', plan.index)}.png" for plan in plans}
-    total = num_scenes * samples_per_scene
-    splits = min(samples_per_scene, math.ceil(2 * workers / num_scenes)) if workers > 1 else 1
+    splits = min(samples_per_scene, math.ceil(2 * workers / len(plans))) if workers > 1 else 1
     per_chunk = math.ceil(samples_per_scene / splits)
     chunks = [
         _Chunk(
@@ -361,23 +416,20 @@ def write_synthetic_dataset(
         for start in range(0, samples_per_scene, per_chunk)
     ]
     results: dict[int, dict[int, tuple[np.ndarray, np.ndarray]]] = {plan.index: {} for plan in plans}
-    with tqdm(total=total, desc=f"synthetic {VERSION}", unit="sample", disable=not progress, file=sys.stderr) as bar:
+    total = len(plans) * samples_per_scene
+    with (
+        tqdm(total=total, desc=f"synthetic {VERSION}", unit="sample", disable=not progress, file=sys.stderr) as bar,
+        ExitStack() as stack,
+    ):
         if workers == 1:
             outputs = map(_run_chunk, chunks)
-            pool = None
         else:
-            method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
-            pool = multiprocessing.get_context(method).Pool(workers)
-            outputs = pool.imap_unordered(_run_chunk, chunks)
-        try:
-            for chunk_results in outputs:
-                for scene_index, sample, fraction, counts in chunk_results:
-                    results[scene_index][sample] = (fraction, counts)
-                bar.update(len(chunk_results))
-        finally:
-            if pool is not None:
-                pool.close()
-                pool.join()
+            pool = stack.enter_context(WorkerPool(_run_chunk, min(workers, len(chunks)), _Chunk.description))
+            outputs = pool.imap_unordered(chunks)
+        for chunk_results in outputs:
+            for scene_index, sample, fraction, counts in chunk_results:
+                results[scene_index][sample] = (fraction, counts)
+            bar.update(len(chunk_results))
     tables = static_tables(tokens)
     for plan in plans:
         for name, records in _scene_tables(
@@ -385,4 +437,3 @@ def write_synthetic_dataset(
         ).items():
             tables.setdefault(name, []).extend(records)
     write_tables(root / VERSION, tables)
-    return root
