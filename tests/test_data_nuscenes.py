@@ -26,6 +26,7 @@ from polarbev.data.synthetic.render import SceneMesh
 from polarbev.data.synthetic.scene import SceneObject, plan_scene
 from polarbev.data.synthetic.tables import Tokens, visibility_token
 from polarbev.data.transforms import resize_crop_for
+from polarbev.errors import DatasetError
 
 matplotlib.use("Agg")
 
@@ -250,24 +251,33 @@ def test_sample_without_all_cameras_is_named(dataroot: Path, tmp_path: Path) -> 
     victim = next(r for r in records if channels[r["calibrated_sensor_token"]] == "CAM_FRONT_RIGHT")
     table.write_text(json.dumps([r for r in records if r["token"] != victim["token"]]))
     with pytest.raises(
-        ValueError, match=rf"sample {victim['sample_token']} .* no sample_data for \['CAM_FRONT_RIGHT'\]"
+        DatasetError,
+        match=rf"sample_data\.json: sample {victim['sample_token']} of scene .* no keyframe sample_data for "
+        r"\['CAM_FRONT_RIGHT'\]",
     ):
         NuScenesBEV(copy, "v1.0-mini", "train")
 
 
 def test_non_finite_calibration_is_named(dataroot: Path, nusc: NuScenes, monkeypatch: pytest.MonkeyPatch) -> None:
     sample = nusc.get("sample", NuScenesBEV(dataroot, "v1.0-mini", "val", image=INPUT, nusc=nusc).entries[0].token)
-    calibration = nusc.get(
-        "calibrated_sensor", nusc.get("sample_data", sample["data"]["CAM_BACK"])["calibrated_sensor_token"]
-    )
+    camera = nusc.get("sample_data", sample["data"]["CAM_BACK"])
+    calibration = nusc.get("calibrated_sensor", camera["calibrated_sensor_token"])
     intrinsic = [list(row) for row in calibration["camera_intrinsic"]]
     intrinsic[0][0] = math.nan
     monkeypatch.setitem(calibration, "camera_intrinsic", intrinsic)
-    dataset = NuScenesBEV(dataroot, "v1.0-mini", "val", image=INPUT, nusc=nusc)
     with pytest.raises(
-        ValueError, match=rf"sample {sample['token']}: lidar2img of \['CAM_BACK'\] .*finite calibration"
+        DatasetError,
+        match=rf"calibrated_sensor\.json: record {calibration['token']}: field 'camera_intrinsic': expected a 3x3 "
+        r"matrix .* found list \[\[nan,",
     ):
-        dataset[0]
+        NuScenesBEV(dataroot, "v1.0-mini", "val", image=INPUT, nusc=nusc)
+    intrinsic[0][0] = 0.0  # finite, but the camera is singular: every point lands on one column
+    with pytest.raises(
+        DatasetError,
+        match=rf"calibrated_sensor\.json: record {calibration['token']} \(CAM_BACK of sample {sample['token']}, "
+        rf"with ego_pose {camera['ego_pose_token']}\): its lidar2img has a singular 3x3 block",
+    ):
+        NuScenesBEV(dataroot, "v1.0-mini", "val", image=INPUT, nusc=nusc)
 
 
 def test_dataloader_with_worker_processes(train_set: NuScenesBEV) -> None:

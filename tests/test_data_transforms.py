@@ -24,6 +24,7 @@ from polarbev.data.transforms import (
     reduction_for,
     resize_crop_for,
 )
+from polarbev.errors import DatasetError
 
 
 @pytest.mark.parametrize(
@@ -92,10 +93,10 @@ def test_load_image_gives_uint8_rgb_and_names_missing_files(tmp_path) -> None:
     with pytest.raises(FileNotFoundError, match=r"nothing\.jpg does not exist"):
         load_image(tmp_path / "nothing.jpg", image)
     (tmp_path / "broken.jpg").write_bytes(b"not a jpeg")
-    with pytest.raises(FileNotFoundError, match="is not a readable image"):
+    with pytest.raises(DatasetError, match=r"broken\.jpg is not a readable image"):
         load_image(tmp_path / "broken.jpg", image)
     (tmp_path / "truncated.jpg").write_bytes(b"\xff\xd8\xff\xe0\x00\x10JFIF")
-    with pytest.raises(FileNotFoundError, match="is not a readable image"):
+    with pytest.raises(DatasetError, match=r"truncated\.jpg is not a readable image"):
         load_image(tmp_path / "truncated.jpg", image)
 
 

@@ -1,6 +1,7 @@
 """``NuScenesBEV``: network inputs and BEV targets from any nuScenes-format dataroot.
 
-The tables are read by the official ``nuscenes-devkit``. At construction every sample of the
+The tables are read by the official ``nuscenes-devkit`` through :func:`polarbev.data.tables.load_devkit`,
+and every record the dataset reads is checked as it reads it. At construction every sample of the
 split is reduced to a small picklable entry (image paths, raw intrinsics, camera-from-BEV
 matrices and the annotation footprints in the BEV frame), so ``__getitem__`` reads six images
 and rasterises labels (:mod:`polarbev.data.labels`) without touching the devkit, and worker
@@ -22,17 +23,31 @@ from torch.utils.data import Dataset
 
 from polarbev.config import SETTING2, BEVGridConfig, ImageConfig, VisibilityMode
 from polarbev.data.labels import VISIBILITY_MODES, BEVBoxes, rasterise
-from polarbev.data.nuscenes_names import CAMERA_NAMES, LIDAR_CHANNEL, TABLE_NAMES, VISIBILITY_TOKENS
+from polarbev.data.nuscenes_names import CAMERA_NAMES, LIDAR_CHANNEL
+from polarbev.data.tables import (
+    CAMERA_FIELDS,
+    Record,
+    check_dataroot,
+    check_record,
+    check_tables,
+    devkit_table_path,
+    get_record,
+    load_devkit,
+)
 from polarbev.data.transforms import (
     FOOTPRINT_SIGNS,
     adjust_intrinsics,
     flat_pose_matrix,
     lidar2img,
     load_image,
-    pose_matrix,
+    pose_matrices,
     quaternion_matrices,
+    rigid_inverse,
 )
-from polarbev.geometry import describe_projection_faults, projection_faults
+from polarbev.errors import DatasetError, MissingInputError
+from polarbev.geometry import PROJECTION_FAULTS, projection_faults
+
+__all__ = ["NuScenesBEV", "SampleEntry", "check_dataroot", "index_sample", "load_devkit", "split_scene_names"]
 
 LabelSets = Mapping[str, tuple[BEVGridConfig, VisibilityMode]]
 
@@ -44,6 +59,7 @@ class SampleEntry:
     Attributes:
         token: the sample token.
         image_paths: absolute image paths, CAMERA_NAMES order.
+        image_sizes: (width, height) pixels of each image per its ``sample_data`` record.
         intrinsics: (6, 3, 3) raw-image intrinsics.
         cam_from_bev: (6, 4, 4) BEV frame -> world -> ego at the camera's timestamp -> camera.
         boxes: the sample's annotations in the BEV frame.
@@ -51,23 +67,10 @@ class SampleEntry:
 
     token: str
     image_paths: tuple[str, ...]
+    image_sizes: tuple[tuple[int, int], ...]
     intrinsics: np.ndarray
     cam_from_bev: np.ndarray
     boxes: BEVBoxes
-
-
-def check_dataroot(dataroot: str | Path, version: str) -> None:
-    """``FileNotFoundError`` naming the missing dataroot, version folder or table file."""
-    root = Path(dataroot)
-    if not root.is_dir():
-        raise FileNotFoundError(f"nuScenes dataroot {root} does not exist or is not a folder")
-    folder = root / version
-    if not folder.is_dir():
-        present = sorted(path.name for path in root.iterdir() if path.is_dir() and path.name.startswith("v1.0"))
-        raise FileNotFoundError(f"nuScenes version folder {folder} does not exist (version folders present: {present})")
-    for name in TABLE_NAMES:
-        if not (folder / f"{name}.json").is_file():
-            raise FileNotFoundError(f"nuScenes table file {folder / (name + '.json')} is missing")
 
 
 def split_scene_names(version: str, split: str) -> set[str]:
@@ -81,20 +84,15 @@ def split_scene_names(version: str, split: str) -> set[str]:
     return set(splits[split])
 
 
-def _annotation_boxes(nusc: Any, sample: dict[str, Any], bev_from_world: np.ndarray) -> BEVBoxes:
+def _annotation_boxes(nusc: NuScenes, sample: Record, bev_from_world: np.ndarray) -> BEVBoxes:
     """The sample's annotations as footprints in the BEV frame."""
-    records = [nusc.get("sample_annotation", token) for token in sample["anns"]]
-    for record in records:
-        if record["visibility_token"] not in VISIBILITY_TOKENS:
-            raise ValueError(
-                f"sample_annotation {record['token']}: visibility_token must be one of {VISIBILITY_TOKENS}, "
-                f"got {record['visibility_token']!r}"
-            )
+    referrer = f"sample {sample['token']} (its annotations)"
+    records = [get_record(nusc, "sample_annotation", token, referrer) for token in sample["anns"]]
     if not records:
         return BEVBoxes(np.zeros((0, 4, 2)), (), np.zeros(0, np.int64))
     centres = np.array([record["translation"] for record in records], np.float64)
     width, length, height = np.array([record["size"] for record in records], np.float64).T
-    rotations = quaternion_matrices(np.array([record["rotation"] for record in records]))
+    rotations = quaternion_matrices(np.array([record["rotation"] for record in records], np.float64))
     local = np.stack(
         [
             FOOTPRINT_SIGNS[None, :, 0] * length[:, None] / 2,
@@ -112,32 +110,98 @@ def _annotation_boxes(nusc: Any, sample: dict[str, Any], bev_from_world: np.ndar
     )
 
 
-def index_sample(nusc: Any, sample_token: str) -> SampleEntry:
-    """Reduce one sample to a :class:`SampleEntry`; ``ValueError`` names a sample without all cameras."""
-    sample = nusc.get("sample", sample_token)
+def index_sample(nusc: NuScenes, sample: Record) -> SampleEntry:
+    """Reduce one sample record to a :class:`SampleEntry`, checking every record it reads
+    (:func:`polarbev.data.tables.get_record`). ``DatasetError`` names a sample without all cameras, a
+    record that breaks the schema and a token that names no record."""
+    token = sample["token"]
     missing = [channel for channel in (*CAMERA_NAMES, LIDAR_CHANNEL) if channel not in sample["data"]]
     if missing:
-        scene = nusc.get("scene", sample["scene_token"])["name"]
-        raise ValueError(
-            f"sample {sample_token} of scene {scene} has no sample_data for {missing} (it has "
-            f"{sorted(sample['data'])}); NuScenesBEV needs {list(CAMERA_NAMES)} and {LIDAR_CHANNEL}"
+        scene = get_record(nusc, "scene", sample["scene_token"], f"sample {token} (scene_token)")["name"]
+        raise DatasetError(
+            f"{devkit_table_path(nusc, 'sample_data')}: sample {token} of scene {scene} has no keyframe "
+            f"sample_data for {missing} "
+            f"(it has {sorted(sample['data'])}); NuScenesBEV needs {list(CAMERA_NAMES)} and {LIDAR_CHANNEL}"
         )
-    lidar = nusc.get("sample_data", sample["data"][LIDAR_CHANNEL])
-    lidar_pose = nusc.get("ego_pose", lidar["ego_pose_token"])
-    world_from_bev = flat_pose_matrix(lidar_pose["translation"], lidar_pose["rotation"])
-    paths, intrinsics, cam_from_bev = [], [], []
+    data = {
+        channel: get_record(nusc, "sample_data", sample["data"][channel], f"sample {token} ({channel})")
+        for channel in (*CAMERA_NAMES, LIDAR_CHANNEL)
+    }
+    poses = {
+        channel: get_record(nusc, "ego_pose", record["ego_pose_token"], f"sample_data {record['token']}")
+        for channel, record in data.items()
+    }
+    calibrations = []
     for channel in CAMERA_NAMES:
-        record = nusc.get("sample_data", sample["data"][channel])
-        calibration = nusc.get("calibrated_sensor", record["calibrated_sensor_token"])
-        pose = nusc.get("ego_pose", record["ego_pose_token"])
-        world_from_cam = pose_matrix(pose["translation"], pose["rotation"]) @ pose_matrix(
-            calibration["translation"], calibration["rotation"]
+        record = data[channel]
+        check_record(devkit_table_path(nusc, "sample_data"), record, CAMERA_FIELDS["sample_data"])
+        calibration = get_record(
+            nusc, "calibrated_sensor", record["calibrated_sensor_token"], f"sample_data {record['token']}"
         )
-        paths.append(str(Path(nusc.dataroot) / record["filename"]))
-        intrinsics.append(np.array(calibration["camera_intrinsic"], np.float64).reshape(3, 3))
-        cam_from_bev.append(np.linalg.inv(world_from_cam) @ world_from_bev)
-    boxes = _annotation_boxes(nusc, sample, np.linalg.inv(world_from_bev))
-    return SampleEntry(sample_token, tuple(paths), np.stack(intrinsics), np.stack(cam_from_bev), boxes)
+        check_record(devkit_table_path(nusc, "calibrated_sensor"), calibration, CAMERA_FIELDS["calibrated_sensor"])
+        calibrations.append(calibration)
+    lidar_pose = poses[LIDAR_CHANNEL]
+    world_from_bev = flat_pose_matrix(lidar_pose["translation"], lidar_pose["rotation"])
+    world_from_ego = pose_matrices(
+        [poses[channel]["translation"] for channel in CAMERA_NAMES],
+        [poses[channel]["rotation"] for channel in CAMERA_NAMES],
+    )
+    ego_from_cam = pose_matrices(
+        [calibration["translation"] for calibration in calibrations],
+        [calibration["rotation"] for calibration in calibrations],
+    )
+    cam_from_bev = rigid_inverse(world_from_ego @ ego_from_cam) @ world_from_bev
+    return SampleEntry(
+        token,
+        tuple(str(Path(nusc.dataroot) / data[channel]["filename"]) for channel in CAMERA_NAMES),
+        tuple((data[channel]["width"], data[channel]["height"]) for channel in CAMERA_NAMES),
+        np.array([calibration["camera_intrinsic"] for calibration in calibrations], np.float64),
+        cam_from_bev,
+        _annotation_boxes(nusc, sample, rigid_inverse(world_from_bev)),
+    )
+
+
+def scene_samples(nusc: NuScenes, scene: Record) -> list[Record]:
+    """The sample records of ``scene`` in order (``first_sample_token``, then each ``next``);
+    ``DatasetError`` names a token of no record and a ``next`` that leads back into the scene."""
+    samples: list[Record] = []
+    seen: set[str] = set()
+    token, referrer = scene["first_sample_token"], f"scene {scene['name']} (first_sample_token)"
+    while token:
+        if token in seen:
+            raise DatasetError(
+                f"{devkit_table_path(nusc, 'sample')}: {referrer} is {token!r}, a sample already in scene "
+                f"{scene['name']}; expected the samples to form a chain, not a loop"
+            )
+        seen.add(token)
+        samples.append(get_record(nusc, "sample", token, referrer))
+        token, referrer = samples[-1]["next"], f"sample {token} (next)"
+    return samples
+
+
+def check_calibration(nusc: NuScenes, entries: list[SampleEntry]) -> None:
+    """``DatasetError`` naming the first camera whose calibration cannot project
+    (:func:`polarbev.geometry.projection_faults` of its raw ``lidar2img``), with its calibrated_sensor
+    and ego_pose records. One batched check over all ``entries``; resizing to the input size scales
+    the first two rows and shifts the second by the third, which changes none of the faults."""
+    if not entries:
+        return
+    matrices = lidar2img(
+        np.stack([entry.intrinsics for entry in entries]), np.stack([entry.cam_from_bev for entry in entries])
+    )
+    faults = projection_faults(torch.from_numpy(matrices))
+    faulty = faults.any(-1).nonzero().tolist()
+    if not faulty:
+        return
+    sample_index, camera = faulty[0]
+    entry, channel = entries[sample_index], CAMERA_NAMES[camera]
+    fault = PROJECTION_FAULTS[int(faults[sample_index, camera].nonzero()[0, 0])]
+    record = nusc.get("sample_data", nusc.get("sample", entry.token)["data"][channel])
+    raise DatasetError(
+        f"{devkit_table_path(nusc, 'calibrated_sensor')}: record {record['calibrated_sensor_token']} ({channel} "
+        f"of sample {entry.token}, with ego_pose {record['ego_pose_token']}): its lidar2img has {fault}; expected "
+        f"a camera_intrinsic and poses that project (camera_intrinsic {entry.intrinsics[camera].tolist()})"
+    )
 
 
 class NuScenesBEV(Dataset):
@@ -158,8 +222,11 @@ class NuScenesBEV(Dataset):
     device, :class:`polarbev.PolarBEV`); ``lidar2img`` float32
     (6, 4, 4) BEV point -> (u d, v d, d, 1) in input pixels; ``intrinsics`` float32 (6, 3, 3) of the
     input images; ``sample_token`` str; ``targets`` name -> :func:`polarbev.data.labels.rasterise` output.
-    Building a sample raises ``ValueError`` naming the sample and the cameras whose ``lidar2img`` cannot
-    project (:func:`polarbev.geometry.projection_faults`: non-finite, a zero depth row, a singular 3x3 block).
+    Construction raises ``MissingInputError`` for a missing file and ``DatasetError`` naming the table file
+    and the record for a table or record that breaks the schema (:mod:`polarbev.data.tables`) and for a
+    camera whose calibration cannot project (:func:`polarbev.geometry.projection_faults`: non-finite, a
+    zero depth row, a singular 3x3 block). Building a sample raises them naming the image file for a
+    missing, unreadable or cut-short image and for one whose size is not its ``sample_data`` record's.
     """
 
     def __init__(
@@ -179,22 +246,21 @@ class NuScenesBEV(Dataset):
                 )
         self.image = image
         if nusc is None:
-            check_dataroot(dataroot, version)
-            nusc = NuScenes(version=version, dataroot=str(dataroot), verbose=False)
+            nusc = load_devkit(dataroot, version)
         elif nusc.version != version:
             raise ValueError(f"the given NuScenes object holds {nusc.version}, not the requested {version}")
+        else:
+            check_tables(nusc)
         self.nusc = nusc
         wanted = split_scene_names(version, split)
         scenes = [scene for scene in nusc.scene if scene["name"] in wanted]
         if not scenes:
             present = sorted(scene["name"] for scene in nusc.scene)
             raise ValueError(f"no scene of split {split!r} in {dataroot}/{version} (scenes present: {present})")
-        self.entries: list[SampleEntry] = []
-        for scene in scenes:
-            token = scene["first_sample_token"]
-            while token:
-                self.entries.append(index_sample(nusc, token))
-                token = nusc.get("sample", token)["next"]
+        self.entries: list[SampleEntry] = [
+            index_sample(nusc, sample) for scene in scenes for sample in scene_samples(nusc, scene)
+        ]
+        check_calibration(nusc, self.entries)
 
     def __len__(self) -> int:
         return len(self.entries)
@@ -209,27 +275,16 @@ class NuScenesBEV(Dataset):
         images, intrinsics, projections = [], [], []
         for camera, path in enumerate(entry.image_paths):
             try:
-                image, resize = load_image(path, self.image)
-            except FileNotFoundError as error:
-                raise FileNotFoundError(f"{error} (sample {entry.token}, {CAMERA_NAMES[camera]})") from None
+                image, resize = load_image(path, self.image, entry.image_sizes[camera])
+            except (MissingInputError, DatasetError) as error:
+                raise type(error)(f"{error} (sample {entry.token}, {CAMERA_NAMES[camera]})") from None
             adjusted = adjust_intrinsics(entry.intrinsics[camera], resize)
             images.append(image)
             intrinsics.append(adjusted)
             projections.append(lidar2img(adjusted, entry.cam_from_bev[camera]))
-        projection = np.stack(projections).astype(np.float32)
-        faults = projection_faults(torch.from_numpy(projection))
-        if bool(faults.any()):
-            found = "; ".join(
-                f"of {[CAMERA_NAMES[camera] for (camera,) in cameras]} has {fault}"
-                for fault, cameras in describe_projection_faults(faults)
-            )
-            raise ValueError(
-                f"sample {entry.token}: lidar2img {found}; expected finite calibration that projects "
-                "(calibrated_sensor camera_intrinsic, translation, rotation and the ego poses)"
-            )
         return {
             "images": torch.from_numpy(np.stack(images)),
-            "lidar2img": torch.from_numpy(projection),
+            "lidar2img": torch.from_numpy(np.stack(projections).astype(np.float32)),
             "intrinsics": torch.from_numpy(np.stack(intrinsics).astype(np.float32)),
             "sample_token": entry.token,
             "targets": {name: rasterise(entry.boxes, grid, mode) for name, (grid, mode) in self.label_sets.items()},

@@ -14,6 +14,7 @@ import numpy as np
 from pyquaternion import Quaternion
 
 from polarbev.config import ImageConfig
+from polarbev.errors import DatasetError, MissingInputError
 
 
 @dataclass(frozen=True)
@@ -104,7 +105,16 @@ def reduction_for(width: int, height: int, resize: ResizeCrop) -> int:
     return 1
 
 
-def load_image(path: str | Path, image: ImageConfig) -> tuple[np.ndarray, ResizeCrop]:
+JPEG_END = b"\xff\xd9"
+"""The JPEG end-of-image marker; a file cut short lacks it (libjpeg then fills the missing rows with grey)."""
+
+JPEG_TAIL = 1024
+"""Bytes at the end of a JPEG file searched for :data:`JPEG_END` (room for padding after it)."""
+
+
+def load_image(
+    path: str | Path, image: ImageConfig, record_size: tuple[int, int] | None = None
+) -> tuple[np.ndarray, ResizeCrop]:
     """Read an image file and make it a network input.
 
     Returns the image, uint8 (3, H, W) RGB (contiguous; the model normalises it, see
@@ -114,23 +124,39 @@ def load_image(path: str | Path, image: ImageConfig) -> tuple[np.ndarray, Resize
     full-size pixel coordinates to input pixels as a full-size decode, so :func:`adjust_intrinsics`
     holds unchanged; the pixels differ from a full-size decode by under one level on average
     (0.2-0.6 measured, a few levels at the 99th percentile; tests/test_data_transforms.py).
-    ``FileNotFoundError`` names a missing or unreadable file.
+
+    ``record_size`` (width, height) pixels is the size the image's calibration was made for (its
+    ``sample_data`` record): a file of another size would be calibrated wrongly, so it is refused.
+
+    Raises:
+        MissingInputError: the file does not exist.
+        DatasetError: the file is not a readable image, a JPEG without its end marker (cut short), or
+            not of ``record_size``; the message names the file.
     """
     try:
         data = Path(path).read_bytes()
     except FileNotFoundError:
-        raise FileNotFoundError(f"camera image {path} does not exist") from None
-    except OSError:
-        data = b""
+        raise MissingInputError(f"camera image {path} does not exist") from None
+    except OSError as error:
+        raise DatasetError(f"camera image {path} cannot be read: {error.strerror}") from None
     size = jpeg_size(data)
+    if size is not None and JPEG_END not in data[-JPEG_TAIL:]:
+        raise DatasetError(
+            f"camera image {path} is a JPEG without its end-of-image marker ({len(data)} bytes): the file is cut short"
+        )
+    if size is not None and record_size is not None and size != tuple(record_size):
+        raise _size_mismatch(path, size, record_size)
     factor = reduction_for(*size, resize_crop_for(*size, image)) if size is not None else 1
     raw = cv2.imdecode(np.frombuffer(data, np.uint8), DECODE_FLAGS[factor]) if data else None
     if raw is not None and factor > 1 and raw.shape[:2] != (size[1] // factor, size[0] // factor):
         raw = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)  # e.g. an EXIF rotation: full size
         factor = 1
     if raw is None:
-        raise FileNotFoundError(f"camera image {path} is not a readable image")
-    resize = resize_crop_for(raw.shape[1] * factor, raw.shape[0] * factor, image)
+        raise DatasetError(f"camera image {path} is not a readable image ({len(data)} bytes)")
+    actual = (raw.shape[1] * factor, raw.shape[0] * factor)
+    if record_size is not None and actual != tuple(record_size):
+        raise _size_mismatch(path, actual, record_size)
+    resize = resize_crop_for(*actual, image)
     target = (resize.resized_width, resize.resized_height)
     if (raw.shape[1], raw.shape[0]) != target:
         interpolation = cv2.INTER_AREA if raw.shape[1] > resize.resized_width else cv2.INTER_LINEAR
@@ -138,11 +164,19 @@ def load_image(path: str | Path, image: ImageConfig) -> tuple[np.ndarray, Resize
     return np.ascontiguousarray(raw[resize.crop_top :, :, ::-1].transpose(2, 0, 1)), resize
 
 
+def _size_mismatch(path: str | Path, actual: tuple[int, int], record_size: tuple[int, int]) -> DatasetError:
+    return DatasetError(
+        f"camera image {path} is {actual[0]}x{actual[1]} pixels, but its sample_data record says "
+        f"{record_size[0]}x{record_size[1]}; expected the size its calibration (camera_intrinsic) was made for"
+    )
+
+
 def lidar2img(intrinsics: np.ndarray, cam_from_bev: np.ndarray) -> np.ndarray:
-    """(4, 4) map of a homogeneous BEV-frame point to (u * d, v * d, d, 1): ``intrinsics`` (3, 3) of the
-    network input padded to 4 x 4, times ``cam_from_bev`` (4, 4)."""
-    padded = np.eye(4)
-    padded[:3, :3] = intrinsics
+    """(..., 4, 4) map of a homogeneous BEV-frame point to (u * d, v * d, d, 1): ``intrinsics`` (..., 3, 3)
+    of the network input padded to 4 x 4, times ``cam_from_bev`` (..., 4, 4)."""
+    intrinsics = np.asarray(intrinsics, np.float64)
+    padded = np.broadcast_to(np.eye(4), (*intrinsics.shape[:-2], 4, 4)).copy()
+    padded[..., :3, :3] = intrinsics
     return padded @ cam_from_bev
 
 
@@ -161,12 +195,30 @@ def quaternion_matrices(quaternions: np.ndarray) -> np.ndarray:
     )
 
 
+def pose_matrices(translations: np.ndarray, quaternions: np.ndarray) -> np.ndarray:
+    """(M, 4, 4) ``parent_from_child`` of M poses given as translations (M, 3) and quaternions (M, 4)
+    (w, x, y, z)."""
+    translations = np.asarray(translations, np.float64).reshape(-1, 3)
+    matrices = np.zeros((len(translations), 4, 4))
+    matrices[:, :3, :3] = quaternion_matrices(quaternions)
+    matrices[:, :3, 3] = translations
+    matrices[:, 3, 3] = 1.0
+    return matrices
+
+
+def rigid_inverse(matrices: np.ndarray) -> np.ndarray:
+    """Inverses (..., 4, 4) of rigid transforms (..., 4, 4) ``[R t; 0 1]``: ``[R^T -R^T t; 0 1]``."""
+    rotations_t = np.swapaxes(matrices[..., :3, :3], -1, -2)
+    inverse = np.zeros_like(matrices)
+    inverse[..., :3, :3] = rotations_t
+    inverse[..., :3, 3] = -(rotations_t @ matrices[..., :3, 3:])[..., 0]
+    inverse[..., 3, 3] = 1.0
+    return inverse
+
+
 def pose_matrix(translation: np.ndarray, quaternion: np.ndarray) -> np.ndarray:
     """(4, 4) ``parent_from_child`` of a pose given as translation (3,) and quaternion (w, x, y, z)."""
-    matrix = np.eye(4)
-    matrix[:3, :3] = quaternion_matrices(np.asarray(quaternion))[0]
-    matrix[:3, 3] = translation
-    return matrix
+    return pose_matrices(translation, quaternion)[0]
 
 
 def flat_pose_matrix(translation: np.ndarray, quaternion: np.ndarray) -> np.ndarray:

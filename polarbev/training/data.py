@@ -18,11 +18,10 @@ def build_datasets(
     """The training split (targets ``"train"`` on the model's grid and ``cfg.visibility``), the
     validation split (every evaluation label set), and those label sets. One devkit instance is
     shared by both; ``verbose`` lets it report its table loading (half a minute for v1.0-trainval)."""
-    from nuscenes.nuscenes import NuScenes
-
     from polarbev.data import NuScenesBEV
+    from polarbev.data.tables import load_devkit
 
-    nusc = NuScenes(version=cfg.version, dataroot=cfg.dataroot, verbose=verbose)
+    nusc = load_devkit(cfg.dataroot, cfg.version, verbose=verbose)
     train_set = NuScenesBEV(
         cfg.dataroot,
         cfg.version,

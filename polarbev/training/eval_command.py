@@ -47,10 +47,8 @@ def evaluate_checkpoint(args: argparse.Namespace) -> dict[str, dict[str, float |
 
     ``args.version`` None means the one version folder ``args.dataroot`` holds.
     """
-    from nuscenes.nuscenes import NuScenes
-
     from polarbev.data import NuScenesBEV
-    from polarbev.data.nuscenes_dataset import check_dataroot
+    from polarbev.data.tables import check_dataroot, load_devkit
 
     version = resolve_version(args.dataroot, args.version)
     check_dataroot(args.dataroot, version)
@@ -59,7 +57,7 @@ def evaluate_checkpoint(args: argparse.Namespace) -> dict[str, dict[str, float |
     try:
         model = load_model(args.checkpoint, context.device)
         label_sets = evaluation_label_sets(model.config, rasterisation=args.labels)
-        nusc = NuScenes(version=version, dataroot=str(args.dataroot), verbose=progress)
+        nusc = load_devkit(args.dataroot, version, verbose=progress)
         dataset = NuScenesBEV(
             args.dataroot, version, args.split, image=model.config.image, label_sets=label_sets, nusc=nusc
         )
