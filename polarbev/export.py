@@ -23,6 +23,7 @@ centerness (B, 1, X, Y)) of :class:`FlatOutputs` instead of the model's nested d
 from __future__ import annotations
 
 import copy
+import dataclasses
 import importlib.util
 import json
 import warnings
@@ -34,17 +35,20 @@ import torch
 from torch import nn
 
 from polarbev.config import PolarBEVConfig
+from polarbev.errors import InputTypeError, InputValueError
 from polarbev.geometry import ring_rig_lidar2img
 from polarbev.inference.agreement import vehicle_iou
 from polarbev.model import PolarBEV
 from polarbev.model.normalization import normalize_images, pixel_statistics
-from polarbev.model.validation import check_inputs
+from polarbev.model.validation import InputSpec, check_inputs, check_runner_inputs
 from polarbev.runtime import set_backend
 
 Exporter = Literal["dynamo", "torchscript"]
 
 DEFAULT_OPSET = 18
 """ONNX opset of the export: >= 16 for GridSample; 18 is what torch's dynamo exporter emits natively."""
+MIN_OPSET = 16
+"""The lowest opset the model exports to (GridSample)."""
 
 INPUT_NAMES = ("images", "lidar2img")
 OUTPUT_NAMES = ("segmentation", "offset", "centerness")
@@ -91,15 +95,43 @@ def example_inputs(
     return images.to(device), lidar2img.to(device)
 
 
+def supported_opsets(exporter: Exporter) -> range:
+    """The ONNX opsets ``exporter`` writes the model in: from :data:`MIN_OPSET` (GridSample) to the newest
+    that this torch.onnx supports (the legacy tracer stops earlier than the dynamo exporter)."""
+    from torch.onnx import _constants
+
+    newest = _constants.ONNX_MAX_OPSET if exporter == "dynamo" else _constants.ONNX_TORCHSCRIPT_EXPORTER_MAX_OPSET
+    return range(MIN_OPSET, newest + 1)
+
+
+def _check_export_arguments(model: object, opset: object, exporter: object) -> None:
+    """Reject a ``model``, ``opset`` or ``exporter`` that :func:`export_onnx` cannot take, naming it."""
+    if not isinstance(model, PolarBEV):
+        raise InputTypeError(f"model must be a polarbev.PolarBEV, got {type(model).__name__}")
+    if exporter not in ("dynamo", "torchscript"):
+        raise InputValueError(f"exporter must be 'dynamo' or 'torchscript', got {exporter!r}")
+    if isinstance(opset, bool) or not isinstance(opset, int):
+        raise InputTypeError(f"opset must be an integer, got {type(opset).__name__} {opset!r}")
+    opsets = supported_opsets(exporter)
+    if opset not in opsets:
+        raise InputValueError(
+            f"opset must be in {opsets.start}..{opsets.stop - 1} for the {exporter} exporter (GridSample needs "
+            f"{MIN_OPSET}; {opsets.stop - 1} is the newest this torch.onnx writes), got {opset}"
+        )
+
+
 def _check_example(model: PolarBEV, images: torch.Tensor, lidar2img: torch.Tensor) -> None:
     """Reject example inputs the model cannot take, naming the expected shapes."""
     try:
         check_inputs(images, lidar2img, model.config)
-    except ValueError as error:
+    except (InputValueError, InputTypeError) as error:
         expected = input_shapes(model.config)
-        raise ValueError(f"cannot export with these inputs: {error} (the model expects {expected})") from error
+        raise type(error)(f"cannot export with these inputs: {error} (the model expects {expected})") from error
     if images.shape[0] < 2:
-        raise ValueError("export with a batch of at least 2 examples, so the batch dimension stays dynamic")
+        raise InputValueError(
+            f"export with a batch of at least 2 examples, so the batch dimension stays dynamic; got "
+            f"images {tuple(images.shape)}"
+        )
 
 
 def export_onnx(
@@ -114,23 +146,26 @@ def export_onnx(
 
     Args:
         example: (images, lidar2img) to trace with, batch >= 2; default :func:`example_inputs`.
-        opset: ONNX opset, >= 16 (GridSample).
+        opset: ONNX opset in :func:`supported_opsets` (``exporter``): >= 16 (GridSample), at most the
+            newest this torch.onnx writes.
         exporter: ``"dynamo"`` (needs ``onnxscript``) or ``"torchscript"``.
 
     Returns:
         ``path``. The file records the model's configuration under the metadata key
         :data:`CONFIG_METADATA_KEY`, which :class:`OnnxPolarBEV` reads.
+
+    Raises:
+        InputTypeError, InputValueError: an argument out of range or of the wrong type, named.
+        RuntimeError: the written file's opset is not ``opset`` (the exporter could not convert to
+            it); the file is removed.
     """
+    _check_export_arguments(model, opset, exporter)
     if model.config.model.view_transform == "depth":
         raise ValueError(
             "ONNX export covers the height-based view transform only: the depth-based model's splat index "
             "(a sort and a searchsorted of the frustum points) has no ONNX conversion; export it with "
             "torch.export instead (polarbev.export.export_program)"
         )
-    if opset < 16:
-        raise ValueError(f"the model needs ONNX opset >= 16 (GridSample), got {opset}")
-    if exporter not in ("dynamo", "torchscript"):
-        raise ValueError(f"exporter must be 'dynamo' or 'torchscript', got {exporter!r}")
     if exporter == "dynamo" and importlib.util.find_spec("onnxscript") is None:
         raise ImportError("the dynamo ONNX exporter needs onnxscript: pip install 'polarbev[export]'")
     path = Path(path)
@@ -167,14 +202,23 @@ def export_onnx(
                 output_names=list(OUTPUT_NAMES),
                 dynamic_axes={name: {0: "batch"} for name in INPUT_NAMES + OUTPUT_NAMES},
             )
-    _write_config_metadata(path, model.config)
+    _write_config_metadata(path, model.config, opset)
     return path
 
 
-def _write_config_metadata(path: Path, config: PolarBEVConfig) -> None:
+def _write_config_metadata(path: Path, config: PolarBEVConfig, opset: int) -> None:
+    """Record ``config`` in the ONNX file at ``path``, after checking that it holds opset ``opset``
+    (``RuntimeError`` otherwise, the file removed)."""
     import onnx
 
     proto = onnx.load(str(path))
+    written = next((item.version for item in proto.opset_import if item.domain in ("", "ai.onnx")), None)
+    if written != opset:
+        path.unlink()
+        raise RuntimeError(
+            f"{path}: asked for ONNX opset {opset}, but the exporter wrote opset {written} (it could not convert "
+            f"the model to {opset}); the file was removed; export with opset {written} or {DEFAULT_OPSET}"
+        )
     entry = next((item for item in proto.metadata_props if item.key == CONFIG_METADATA_KEY), None)
     entry = entry or proto.metadata_props.add()
     entry.key, entry.value = CONFIG_METADATA_KEY, json.dumps(config.to_dict())
@@ -182,14 +226,19 @@ def _write_config_metadata(path: Path, config: PolarBEVConfig) -> None:
 
 
 class OnnxPolarBEV:
-    """An onnxruntime session of an exported PolarBEV, with shape checks before every run.
+    """An onnxruntime session of an exported PolarBEV, with the model's input check before every run.
 
-    ``runner(images, lidar2img)`` takes numpy arrays or torch tensors, images (B, N, 3, H, W)
-    (ImageNet-normalised float32, or uint8 pixels normalised here with the stored config's mean and
-    std) and lidar2img (B, N, 4, 4) with the N, H, W fixed at export (any B), and returns a dict of numpy
-    arrays: segmentation (B, 2, X, Y), offset (B, 2, X, Y), centerness (B, 1, X, Y).
-    ``input_shapes`` holds the graph's input shapes (the batch as a name), ``config`` the exported
-    model's :class:`PolarBEVConfig` (None for a file without the polarbev metadata).
+    ``runner(images, lidar2img)`` takes numpy arrays or torch tensors (on any device), images
+    (B, N, 3, H, W) (ImageNet-normalised float32, or uint8 pixels normalised here with the stored
+    config's mean and std) and lidar2img (B, N, 4, 4) float32 or float64 with the N, H, W fixed at
+    export (any B >= 1), and returns a dict of numpy arrays: segmentation (B, 2, X, Y), offset
+    (B, 2, X, Y), centerness (B, 1, X, Y). The inputs are checked as the model checks its own
+    (:func:`polarbev.model.validation.check_runner_inputs` with ``input_spec``; the calibration's
+    values too, on the CPU) before onnxruntime sees them: a wrong shape, an empty batch, a dtype the
+    graph does not take or non-finite calibration is an ``InputValueError`` / ``InputTypeError``
+    naming the argument, never a crash of the native runtime. ``input_shapes`` holds the graph's
+    input shapes (the batch as a name), ``config`` the exported model's :class:`PolarBEVConfig`
+    (None for a file without the polarbev metadata, which then takes normalised images only).
     """
 
     def __init__(self, path: str | Path, providers: list[str] | None = None) -> None:
@@ -199,46 +248,101 @@ class OnnxPolarBEV:
         self.session = onnxruntime.InferenceSession(str(self.path), providers=providers or ["CPUExecutionProvider"])
         inputs = {item.name: item for item in self.session.get_inputs()}
         if set(inputs) != set(INPUT_NAMES):
-            raise ValueError(f"{self.path} has inputs {sorted(inputs)}, expected {list(INPUT_NAMES)}")
+            raise InputValueError(f"{self.path} has inputs {sorted(inputs)}, expected {list(INPUT_NAMES)}")
         self.input_shapes = {name: tuple(inputs[name].shape) for name in INPUT_NAMES}
         stored = self.session.get_modelmeta().custom_metadata_map.get(CONFIG_METADATA_KEY)
         self.config = PolarBEVConfig.from_dict(json.loads(stored)) if stored else None
         self._pixel_statistics = pixel_statistics(self.config.image) if self.config is not None else None
+        _, cameras, _, height, width = self.input_shapes["images"]
+        self.input_spec = graph_spec(cameras, height, width, torch.float32, torch.device("cpu"), "this ONNX model")
+        self.input_spec = dataclasses.replace(self.input_spec, pixels=self.config is not None)
 
     def expected_shape(self, name: str) -> str:
         """The shape of input ``name`` as text, the dynamic batch shown as ``B``."""
         dims = [dim if isinstance(dim, int) else "B" for dim in self.input_shapes[name]]
         return "(" + ", ".join(str(dim) for dim in dims) + ")"
 
-    def check(self, images: np.ndarray, lidar2img: np.ndarray) -> None:
-        """Raise ``ValueError`` naming the expected shape when an input does not fit the exported graph."""
-        batch = None
-        for name, array in zip(INPUT_NAMES, (images, lidar2img), strict=True):
-            expected = self.input_shapes[name]
-            fits = array.ndim == len(expected) and all(
-                not isinstance(dim, int) or dim == size for dim, size in zip(expected, array.shape, strict=True)
-            )
-            if not fits:
-                raise ValueError(
-                    f"{name} must be {self.expected_shape(name)} for this exported model, got {tuple(array.shape)}"
-                )
-            if array.dtype != np.float32:
-                raise ValueError(f"{name} must be float32, got {array.dtype}")
-            if batch is not None and array.shape[0] != batch:
-                raise ValueError(f"batch mismatch: images have B = {batch}, lidar2img has B = {array.shape[0]}")
-            batch = array.shape[0]
+    def check(self, images: Any, lidar2img: Any) -> None:
+        """Raise ``InputValueError`` / ``InputTypeError`` naming the argument when an input does not fit
+        the exported graph (see the class docstring)."""
+        check_runner_inputs(_as_tensor("images", images), _as_tensor("lidar2img", lidar2img), self.input_spec)
 
     def __call__(self, images: Any, lidar2img: Any) -> dict[str, np.ndarray]:
-        arrays = [_as_array(item) for item in (images, lidar2img)]
-        if arrays[0].dtype == np.uint8 and self._pixel_statistics is not None:
-            arrays[0] = normalize_images(torch.from_numpy(arrays[0]), *self._pixel_statistics, torch.float32).numpy()
-        self.check(*arrays)
+        images, lidar2img = _as_tensor("images", images), _as_tensor("lidar2img", lidar2img)
+        check_runner_inputs(images, lidar2img, self.input_spec)
+        images, lidar2img = images.detach().cpu(), lidar2img.detach().cpu().float()
+        if images.dtype == torch.uint8:
+            images = normalize_images(images, *self._pixel_statistics, torch.float32)
+        arrays = [np.ascontiguousarray(tensor.numpy()) for tensor in (images, lidar2img)]
         outputs = self.session.run(list(OUTPUT_NAMES), dict(zip(INPUT_NAMES, arrays, strict=True)))
         return dict(zip(OUTPUT_NAMES, outputs, strict=True))
 
 
-def _as_array(value: Any) -> np.ndarray:
-    return value.detach().cpu().numpy() if isinstance(value, torch.Tensor) else np.asarray(value)
+def graph_spec(
+    cameras: object, height: object, width: object, dtype: torch.dtype, device: torch.device, subject: str
+) -> InputSpec:
+    """The inputs of an exported graph whose images are (B, ``cameras``, 3, ``height``, ``width``) of
+    ``dtype`` on ``device`` (the runner copies its inputs there)."""
+    sizes = (cameras, height, width)
+    if not all(isinstance(size, int) for size in sizes):
+        raise InputValueError(f"{subject} must have fixed N, H, W in its images input, got {sizes}")
+    name = str(dtype).removeprefix("torch.")
+    return InputSpec(
+        height=height,
+        width=width,
+        cameras=cameras,
+        dtype=dtype,
+        device=device,
+        copies=True,
+        pixels=False,
+        subject=subject,
+        dtype_source="the exported graph's input dtype",
+        fix_dtype=f"convert with images.to(torch.{name})",
+        fix_cameras="export a model built for that many cameras",
+    )
+
+
+def _as_tensor(name: str, value: object) -> torch.Tensor:
+    """``value`` (a torch tensor or a numpy array) as a tensor, without a copy; ``InputTypeError`` otherwise."""
+    if isinstance(value, torch.Tensor):
+        return value
+    if isinstance(value, np.ndarray):
+        try:
+            return torch.from_numpy(value)
+        except TypeError:
+            raise InputTypeError(f"{name} must be a numeric array, got numpy dtype {value.dtype}") from None
+    raise InputTypeError(f"{name} must be a numpy array or a torch.Tensor, got {type(value).__name__}")
+
+
+class ProgramPolarBEV:
+    """A ``torch.export`` program of PolarBEV (:func:`export_program`, or a ``.pt2`` file saved from
+    one) behind the model's input check.
+
+    ``runner(images, lidar2img)`` takes images (B, N, 3, H, W) ImageNet-normalised in the program's
+    dtype and lidar2img (B, N, 4, 4) float32 or float64, on any device (copied to the program's), N, H, W
+    as traced, and returns the dict ``segmentation`` (B, 2, X, Y), ``offset`` (B, 2, X, Y),
+    ``centerness`` (B, 1, X, Y). The inputs are checked first
+    (:func:`polarbev.model.validation.check_runner_inputs` with ``input_spec``), so a wrong input is an
+    ``InputValueError`` / ``InputTypeError`` naming it rather than a guard failure inside the graph.
+    """
+
+    def __init__(self, program: torch.export.ExportedProgram | str | Path) -> None:
+        self.program = torch.export.load(str(program)) if isinstance(program, str | Path) else program
+        self.module = self.program.module()
+        placeholders = {node.name: node for node in self.program.graph.nodes if node.op == "placeholder"}
+        names = self.program.graph_signature.user_inputs
+        if len(names) != len(INPUT_NAMES):
+            raise InputValueError(f"the exported program has inputs {list(names)}, expected {list(INPUT_NAMES)}")
+        images, lidar2img = (placeholders[name].meta["val"] for name in names)
+        _, cameras, _, height, width = (int(size) if isinstance(size, int) else size for size in images.shape)
+        self.input_spec = graph_spec(cameras, height, width, images.dtype, images.device, "this exported program")
+        self._calibration_dtype = lidar2img.dtype
+
+    def __call__(self, images: torch.Tensor, lidar2img: torch.Tensor) -> dict[str, torch.Tensor]:
+        check_runner_inputs(images, lidar2img, self.input_spec)
+        device = self.input_spec.device
+        outputs = self.module(images.to(device), lidar2img.to(device, self._calibration_dtype))
+        return dict(zip(OUTPUT_NAMES, outputs, strict=True))
 
 
 @torch.no_grad()
@@ -277,7 +381,10 @@ def export_program(
     the graph as ``torch.ops.polarbev.*`` custom ops (see :func:`custom_ops_in`), on CPU the
     reference path as aten ops. ``example`` (batch >= 2) defaults to :func:`example_inputs` on the
     model's device. The model is put in eval mode (the program records inference behaviour).
+    :class:`ProgramPolarBEV` runs the program behind the model's input check.
     """
+    if not isinstance(model, PolarBEV):
+        raise InputTypeError(f"model must be a polarbev.PolarBEV, got {type(model).__name__}")
     device = next(model.parameters()).device
     images, lidar2img = example if example is not None else example_inputs(model.config, device=device)
     _check_example(model, images, lidar2img)

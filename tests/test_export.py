@@ -56,19 +56,36 @@ def test_onnx_matches_pytorch_for_any_batch(model, runner):
 
 
 def test_wrong_input_shapes_are_rejected_with_the_expected_shape(model, runner, tmp_path):
-    with pytest.raises(ValueError, match=r"\(B, N, 3, 64, 128\)"):
+    with pytest.raises(ValueError, match=r"\(B, 6, 3, 64, 128\)"):
         export_onnx(model, tmp_path / "bad.onnx", example=(torch.zeros(2, 6, 3, 60, 128), torch.zeros(2, 6, 4, 4)))
     with pytest.raises(ValueError, match="batch of at least 2"):
         export_program(model, example_inputs(model.config, batch=1))
     images, lidar2img = example_inputs(model.config, batch=2)
     with pytest.raises(ValueError, match=r"images must be \(B, 6, 3, 64, 128\) .* got \(2, 6, 3, 128, 64\)"):
         runner(images.transpose(-1, -2), lidar2img)
-    with pytest.raises(ValueError, match=r"lidar2img must be \(B, 6, 4, 4\) .* got \(2, 5, 4, 4\)"):
+    with pytest.raises(ValueError, match=r"camera/batch mismatch: .* lidar2img is \(2, 5\)"):
         runner(images, lidar2img[:, :5])
     with pytest.raises(ValueError, match="batch mismatch"):
         runner(images, lidar2img[:1])
-    with pytest.raises(ValueError, match="float32"):
+    with pytest.raises(TypeError, match=r"images must be float32 \(the exported graph's input dtype\)"):
         runner(images.double(), lidar2img)
+    with pytest.raises(ValueError, match=r"images must have at least one sample \(B >= 1\)"):
+        runner(images[:0], lidar2img[:0])  # onnxruntime itself dies of SIGFPE on an empty batch
+
+
+@pytest.mark.parametrize(
+    ("opset", "exporter", "error", "message"),
+    [
+        (99, "dynamo", ValueError, r"opset must be in 16\.\.\d+ for the dynamo exporter .* got 99"),
+        (15, "torchscript", ValueError, r"opset must be in 16\.\.\d+ for the torchscript exporter .* got 15"),
+        ("18", "dynamo", TypeError, r"opset must be an integer, got str '18'"),
+        (18, "onnx", ValueError, r"exporter must be 'dynamo' or 'torchscript', got 'onnx'"),
+    ],
+)
+def test_export_arguments_out_of_range_are_refused_before_exporting(model, tmp_path, opset, exporter, error, message):
+    with pytest.raises(error, match=message):
+        export_onnx(model, tmp_path / "never.onnx", opset=opset, exporter=exporter)
+    assert not (tmp_path / "never.onnx").exists()
 
 
 def test_torch_export_runs_any_batch_and_keeps_the_fused_ops_as_custom_ops(model, monkeypatch, tmp_path):

@@ -145,15 +145,15 @@ def test_engine_takes_float64_calibration_and_checks_its_inputs():
     with torch.no_grad():
         expected = model(images, lidar2img)["segmentation"]
     torch.testing.assert_close(engine(images, lidar2img.double())["segmentation"], expected, rtol=1e-4, atol=1e-4)
-    with pytest.raises(ValueError, match=r"images must be \(B, N, 3, 64, 128\)"):
+    with pytest.raises(ValueError, match=r"images must be \(B, 6, 3, 64, 128\) for this engine"):
         engine(images[..., :100], lidar2img)
-    with pytest.raises(ValueError, match="lidar2img must be float32 or float64"):
+    with pytest.raises(TypeError, match="lidar2img must be float32 or float64"):
         engine(images, lidar2img.half())
     with pytest.raises(ValueError, match="cuda_graph=True needs a model on a CUDA device"):
         optimize(model, images, lidar2img, cuda_graph=True)
     with pytest.raises(ValueError, match="floating-point dtype"):
         optimize(model, images, lidar2img, dtype=torch.int32)
-    with pytest.raises(ValueError, match="images must be uint8 RGB pixels"):
+    with pytest.raises(TypeError, match="images must be uint8 RGB pixels"):
         engine(images.to(torch.int32), lidar2img)
 
 

@@ -70,7 +70,7 @@ def test_no_cameras_is_rejected(model):
 def test_images_of_another_dtype_than_the_parameters_are_rejected(model, dtype):
     images, lidar2img = inputs()
     with raises_one_line(
-        ValueError, "images must be float32 (the model's parameter dtype)", f"got {dtype}", f"model.to({dtype})"
+        TypeError, "images must be float32 (the model's parameter dtype)", f"got {dtype}", f"model.to({dtype})"
     ):
         model(images.to(dtype), lidar2img)
 
@@ -78,10 +78,10 @@ def test_images_of_another_dtype_than_the_parameters_are_rejected(model, dtype):
 def test_integer_images_other_than_uint8_are_rejected(model):
     images, lidar2img = inputs()
     with raises_one_line(
-        ValueError, "images must be uint8 RGB pixels", "or ImageNet-normalised float32", "got torch.int32"
+        TypeError, "images must be uint8 RGB pixels", "or ImageNet-normalised float32", "got torch.int32"
     ):
         model(images.to(torch.int32), lidar2img)
-    with raises_one_line(ValueError, "images must be uint8 RGB pixels", "floating point", "got torch.int32"):
+    with raises_one_line(TypeError, "images must be uint8 RGB pixels", "floating point", "got torch.int32"):
         check_inputs(images.to(torch.int32), lidar2img, model.config)
 
 
@@ -100,7 +100,7 @@ def test_uint8_images_are_taken_by_models_of_any_dtype(model):
 def test_the_expected_dtype_follows_the_model(model):
     double = copy.deepcopy(model).double()
     images, lidar2img = inputs()
-    with raises_one_line(ValueError, "images must be float64 (the model's parameter dtype)", "got torch.float32"):
+    with raises_one_line(TypeError, "images must be float64 (the model's parameter dtype)", "got torch.float32"):
         double(images, lidar2img)
     check_inputs(images.double(), lidar2img, double.config, torch.float64, torch.device("cpu"))
 
@@ -118,15 +118,15 @@ def test_float64_calibration_is_used_as_float32(model):
         single = model(images, lidar2img)
         double = model(images, lidar2img.double())
     torch.testing.assert_close(double["segmentation"], single["segmentation"])
-    with raises_one_line(ValueError, "lidar2img must be float32 or float64", "got torch.float16", "lidar2img.float()"):
+    with raises_one_line(TypeError, "lidar2img must be float32 or float64", "got torch.float16", "lidar2img.float()"):
         model(images, lidar2img.half())
 
 
 def test_inputs_on_another_device_than_the_model_are_rejected(model):
     images, lidar2img = inputs()
-    with raises_one_line(ValueError, "images and lidar2img must be on the model's device cpu", "got meta and cpu"):
+    with raises_one_line(TypeError, "images and lidar2img must be on the model's device cpu", "got meta and cpu"):
         model(images.to("meta"), lidar2img)
-    with raises_one_line(ValueError, "images and lidar2img must be on the model's device cpu", "got cpu and meta"):
+    with raises_one_line(TypeError, "images and lidar2img must be on the model's device cpu", "got cpu and meta"):
         model(images, lidar2img.to("meta"))
 
 
@@ -308,9 +308,9 @@ def test_missing_and_unexpected_weights_get_one_line(model, tmp_path):
 @pytest.mark.parametrize(
     ("edit", "reason"),
     [
-        (lambda config: config["model"].update(colour="red"), "unknown ModelConfig fields ['colour']"),
-        (lambda config: config["model"].update(feature_channels="32"), "'<' not supported"),
-        (lambda config: config.update(extra={}), "unknown PolarBEVConfig sections ['extra']"),
+        (lambda config: config["model"].update(colour="red"), "unknown ModelConfig field 'colour'"),
+        (lambda config: config["model"].update(feature_channels="32"), "expected an integer, got '32'"),
+        (lambda config: config.update(extra={}), "unknown config section 'extra'"),
     ],
 )
 def test_a_config_that_builds_no_model_gets_one_line(model, tmp_path, edit, reason):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import dataclasses
 import logging
 from collections.abc import Callable, Iterator
 
@@ -11,13 +12,15 @@ import torch
 from torch import nn
 
 from polarbev import runtime
+from polarbev.errors import InputValueError
 from polarbev.inference.folding import fold_batchnorms
 from polarbev.inference.graphs import CapturedCall
 from polarbev.inference.heads import MergedHeads, split_heads
 from polarbev.inference.ring_conv_choice import choose_ring_conv_kernels
 from polarbev.model import PolarBEV
+from polarbev.model.finite import check_finite_weights
 from polarbev.model.ring_layers import fuse_epilogues
-from polarbev.model.validation import check_inputs
+from polarbev.model.validation import check_runner_inputs, model_spec
 
 LOGGER = logging.getLogger(__name__)
 
@@ -50,6 +53,11 @@ class InferenceEngine(nn.Module):
     default); otherwise they are the graph's static outputs, overwritten by the next call of the
     same shape. Host inputs are copied in synchronously, so their buffers may be reused at once.
 
+    Every call checks its inputs as the model does (:func:`polarbev.model.validation.check_runner_inputs`
+    with ``input_spec``: shapes, B >= 1, N, dtypes, no meta tensors, finite calibration where it is on
+    the CPU) before anything is copied or run. The model's weights are checked to be finite
+    (:func:`polarbev.model.finite.check_finite_weights`) before they are folded.
+
     ``folded_batchnorms`` is the number of BatchNorms folded into their convolutions and
     ``unfolded_batchnorms`` the number left in the rewritten model (0 for every PolarBEV variant).
     """
@@ -71,16 +79,18 @@ class InferenceEngine(nn.Module):
         weight = model.image_encoder.stem[0].weight
         self.device = weight.device
         self.dtype = dtype or weight.dtype
-        if not self.dtype.is_floating_point:
-            raise ValueError(f"dtype must be a floating-point dtype, got {self.dtype}")
+        if not isinstance(self.dtype, torch.dtype) or not self.dtype.is_floating_point:
+            raise InputValueError(f"dtype must be a floating-point dtype (a torch.dtype), got {self.dtype!r}")
         on_cuda = self.device.type == "cuda"
         self.cuda_graph = on_cuda if cuda_graph is None else cuda_graph
         if self.cuda_graph and not on_cuda:
-            raise ValueError(f"cuda_graph=True needs a model on a CUDA device, this one is on {self.device}")
+            raise InputValueError(f"cuda_graph=True needs a model on a CUDA device, this one is on {self.device}")
         self.channels_last = channels_last
         self.copy_outputs = copy_outputs
         self.config = model.config
-        check_inputs(example_images, example_lidar2img, self.config)
+        self.input_spec = dataclasses.replace(model_spec(self.config), device=self.device, subject="this engine")
+        check_runner_inputs(example_images, example_lidar2img, self.input_spec)
+        check_finite_weights(model, "the model given to optimize")
         fold_dtype = torch.float64 if weight.dtype == torch.float64 else torch.float32
         images = model.normalize(example_images.to(self.device), fold_dtype).to(fold_dtype)  # as _convert does
         self.model, self.folded_batchnorms = rewrite(model, images, example_lidar2img.to(self.device, torch.float32))
@@ -117,7 +127,7 @@ class InferenceEngine(nn.Module):
         model's were (the fold check ran them): float16 overflows past 65504, bfloat16 does not."""
         maps = [outputs["segmentation"], outputs["offset"], outputs["centerness"], outputs["heights"]]
         if not all(bool(torch.isfinite(value).all()) for value in maps):
-            raise ValueError(
+            raise InputValueError(
                 f"the {self.dtype} engine's outputs on the example inputs are not finite (an activation beyond "
                 "the dtype's range); use dtype=torch.bfloat16 or torch.float32"
             )
@@ -174,7 +184,7 @@ class InferenceEngine(nn.Module):
 
     @torch.inference_mode()
     def forward(self, images: torch.Tensor, lidar2img: torch.Tensor) -> dict[str, object]:
-        check_inputs(images, lidar2img, self.config)
+        check_runner_inputs(images, lidar2img, self.input_spec)
         if images.dtype == torch.uint8:  # normalised on the device before the copy into the graph's input
             images = self._convert(images, lidar2img, self.dtype)[0]
         if self.cuda_graph:

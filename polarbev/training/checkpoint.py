@@ -12,6 +12,7 @@ from polarbev.atomic import atomic_write
 from polarbev.config import PolarBEVConfig
 from polarbev.errors import PolarBEVError
 from polarbev.model import PolarBEV
+from polarbev.model.finite import check_finite_weights
 
 FORMAT = "polarbev-checkpoint"
 FORMAT_VERSION = 1
@@ -23,7 +24,12 @@ class CheckpointError(PolarBEVError, ValueError):
 
 
 def save_checkpoint(path: str | Path, state: dict[str, Any]) -> Path:
-    """Save ``state`` (tensors, numbers, strings, lists, dicts) atomically with the format tag."""
+    """Save ``state`` (tensors, numbers, strings, lists, dicts) atomically with the format tag.
+
+    Raises:
+        DiskFullError: no space (or quota) for the file; the previous one at ``path`` is intact and
+            no temporary file is left (:func:`polarbev.atomic.atomic_write`).
+    """
     payload = {"format": FORMAT, "format_version": FORMAT_VERSION, **state}
     return atomic_write(path, lambda file: torch.save(payload, file))
 
@@ -107,7 +113,9 @@ def load_model(checkpoint: str | Path, device: str | torch.device = "cpu") -> Po
     Weights stored in another floating dtype (e.g. a half-precision copy) are cast into the float32
     parameters. Raises :class:`CheckpointError` in one line, naming the file, for a config the model
     cannot be built from and for weights that do not fit that model (counts of the tensors that differ
-    in shape, are missing or unexpected, with the first of each).
+    in shape, are missing or unexpected, with the first of each), and
+    :class:`polarbev.errors.NonFiniteWeightsError` naming the file and the tensors for weights that
+    hold NaN or infinite values (:func:`polarbev.model.finite.check_finite_weights`).
     """
     path = Path(checkpoint)
     state = load_checkpoint(path)
@@ -123,5 +131,6 @@ def load_model(checkpoint: str | Path, device: str | torch.device = "cpu") -> Po
     mismatch = _weights_mismatch(path, weights, model)
     if mismatch:
         raise CheckpointError(mismatch)
+    check_finite_weights(weights, str(path))
     model.load_state_dict(weights)
     return model.to(device).eval()
