@@ -21,10 +21,13 @@ from nuscenes.nuscenes import NuScenes
 from polarbev.config import ImageConfig, PolarBEVConfig, preset, with_model
 from polarbev.data import NuScenesBEV
 from polarbev.data.synthetic import write_synthetic_dataset
+from polarbev.errors import InputValueError, NonFiniteWeightsError
 from polarbev.geometry import projection_faults, ring_rig_lidar2img
+from polarbev.inference import optimize
 from polarbev.model import PolarBEV
 from polarbev.model.validation import check_inputs
 from polarbev.training.checkpoint import CheckpointError, load_checkpoint, load_model, save_checkpoint
+from polarbev.training.evaluation import evaluate, evaluation_label_sets
 
 SHAPE = (64, 128)  # the tiny preset's input
 
@@ -345,3 +348,53 @@ def test_load_model_neither_warns_of_random_init_nor_reads_the_pretrained_file(m
     with caplog.at_level(logging.WARNING, logger="polarbev"):
         PolarBEV(preset("tiny"))
     assert "starts from random init" in caplog.text, "a model built for training still warns"
+
+
+# ---------------------------------------------------------------------------------------
+# Non-finite weights, and an evaluation over nothing
+# ---------------------------------------------------------------------------------------
+
+
+def nan_weights(model: PolarBEV) -> tuple[dict[str, torch.Tensor], list[str]]:
+    """``model``'s state dict with NaN in two tensors and inf in two more, and those four names."""
+    weights = {key: value.clone() for key, value in model.state_dict().items()}
+    floating = [key for key, value in weights.items() if value.is_floating_point()]
+    spoiled = [floating[0], floating[5], floating[-7], floating[-1]]
+    for key, value in zip(spoiled, (math.nan, math.nan, math.inf, -math.inf), strict=True):
+        weights[key].view(-1)[0] = value
+    return weights, spoiled
+
+
+def test_load_model_names_the_non_finite_tensors(model, tmp_path):
+    weights, spoiled = nan_weights(model)
+    path = write_checkpoint(tmp_path / "diverged.pt", preset("tiny"), weights)
+    total = sum(value.is_floating_point() for value in weights.values())
+    with raises_one_line(
+        NonFiniteWeightsError,
+        f"{path}: 4 of {total} weight tensors hold NaN or infinite values ({', '.join(spoiled[:3])}, ...)",
+        "expected finite weights",
+    ):
+        load_model(path)
+
+
+def test_the_engine_reports_non_finite_weights_before_folding(model):
+    broken = copy.deepcopy(model)
+    broken.load_state_dict(nan_weights(model)[0])
+    with raises_one_line(NonFiniteWeightsError, "the model given to optimize: 4 of ", "hold NaN or infinite values"):
+        optimize(broken, *inputs())
+
+
+def test_an_evaluation_over_no_sample_is_an_error(model):
+    label_sets = evaluation_label_sets(model.config)
+    with raises_one_line(InputValueError, "evaluate: the batches held 0 samples", "expected at least one sample"):
+        evaluate(model, [], label_sets, torch.device("cpu"))
+
+
+def test_eval_of_a_diverged_checkpoint_exits_2_naming_the_tensors(nusc, model, tmp_path, capsys):
+    from polarbev.cli import main
+
+    path = write_checkpoint(tmp_path / "diverged.pt", preset("tiny"), nan_weights(model)[0])
+    status = main(["eval", "--dataroot", nusc.dataroot, "--checkpoint", str(path), "--no-progress", "--workers", "0"])
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert status == 2 and len(lines) == 1, lines
+    assert lines[0].startswith(f"polarbev eval: error: {path}: 4 of ") and "NaN or infinite" in lines[0], lines

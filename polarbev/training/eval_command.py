@@ -10,6 +10,7 @@ from pathlib import Path
 from polarbev.atomic import atomic_write_text
 from polarbev.config import RASTERISATIONS
 from polarbev.data.versions import resolve_version
+from polarbev.errors import DatasetError
 from polarbev.options import INPUT_PATH, OUTPUT_PATH, POSITIVE_INT
 from polarbev.training.arguments import add_data_arguments
 from polarbev.training.checkpoint import load_model
@@ -65,6 +66,12 @@ def evaluate_checkpoint(args: argparse.Namespace) -> dict[str, dict[str, float |
             from torch.utils.data import Subset
 
             dataset = Subset(dataset, range(min(args.max_samples, len(dataset))))
+        if len(dataset) == 0:
+            limit = f" with --max-samples {args.max_samples}" if args.max_samples is not None else ""
+            raise DatasetError(
+                f"{args.dataroot} ({version}): split {args.split!r} has no samples to score{limit}; expected at "
+                "least one"
+            )
         batches = evaluation_batches(dataset, context, args.batch_size, args.workers)
         results = evaluate(model, batches, label_sets, context.device, args.precision, progress=progress)
         if context.is_main:

@@ -10,7 +10,8 @@ import torch
 from tqdm.auto import tqdm
 
 from polarbev.config import SETTING1, SETTING2, BEVGridConfig, PolarBEVConfig, Rasterisation, VisibilityMode
-from polarbev.metrics import IoUMetric, PanopticMetric
+from polarbev.errors import InputValueError
+from polarbev.metrics import IoUMetric, PanopticMetric, all_reduce_sum
 from polarbev.model import PolarBEV
 from polarbev.postprocess import predict_instances
 
@@ -81,7 +82,13 @@ def evaluate(
     rank only). Returns ``{label_set: {"iou", "pq", "sq", "rq", "pixels_tp", ..., "labels"}}``, the
     scores as fractions and counts, and ``"labels"`` the label set's rasterisation convention
     (``"paper"`` or ``"exact"``).
+
+    Raises:
+        InputValueError: ``batches`` held no sample (on any rank): scores over nothing are not 0.0,
+            they are undefined (an empty split, or ``max_samples`` 0?).
     """
+    if not label_sets:
+        raise InputValueError("evaluate: label_sets is empty; expected at least one label set to score")
     was_training = model.training
     model.eval()
     iou = {name: IoUMetric() for name in label_sets}
@@ -90,7 +97,9 @@ def evaluate(
         total = len(batches)  # type: ignore[arg-type]
     except TypeError:
         total = None
+    samples = 0
     for batch in tqdm(batches, desc="eval", total=total, unit="batch", leave=False, disable=not progress):
+        samples += len(batch["images"])
         batch = move_batch(batch, device)
         with autocast(device, precision):
             outputs = model(batch["images"], batch["lidar2img"])
@@ -102,6 +111,11 @@ def evaluate(
             instances = predict_instances(maps["segmentation"], maps["centerness"], maps["offset"])
             panoptic[name].update(instances, target["instance"], target["segmentation"])
     model.train(was_training)
+    if int(all_reduce_sum(torch.tensor([samples]))[0]) == 0:  # pooled: every rank raises alike
+        raise InputValueError(
+            "evaluate: the batches held 0 samples; expected at least one sample to score (an empty split, or "
+            "max_samples 0?)"
+        )
     results = {}
     for name, (bev, _) in label_sets.items():
         scores = iou[name].compute()
