@@ -28,6 +28,7 @@ import argparse
 import json
 import os
 import shutil
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -225,14 +226,26 @@ def train_demo_model(
     dataroot: Path, runs_dir: Path, device: torch.device, steps: int, compile: bool = False
 ) -> TrainedModel:
     """Train the tiny preset (:func:`demo_train_config`) for exactly ``steps`` steps in a new run folder
-    under ``runs_dir``; prints a warning when the model comes out undertrained."""
+    under ``runs_dir``; prints a warning when the model comes out undertrained.
+
+    Raises:
+        StoppedBySignal: SIGINT or SIGTERM stopped the training (its checkpoint is saved).
+    """
     from polarbev.training import train
+    from polarbev.training.interrupt import StoppedBySignal
 
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
     run_dir = new_run_dir(runs_dir)
     print(f"training the tiny preset for {steps} steps on {device} in {run_dir}")
     result = train(demo_train_config(dataroot, run_dir, device, steps, compile))
+    if result["stopped"] == "interrupted":
+        stop_signal = result["stop_signal"]
+        raise StoppedBySignal(
+            stop_signal,
+            f"training stopped by {stop_signal} after step {result['step']} of {steps}; its checkpoint is "
+            f"{result['checkpoint']}",
+        )
     trained = TrainedModel(Path(result["checkpoint"]), run_dir, result["step"], validation_iou(result["validation"]))
     score = "n/a" if trained.val_iou is None else f"{trained.val_iou:.3f}"
     print(f"trained {trained.steps} steps in {result['elapsed_s']:.0f} s, val IoU {score}; curves: {result['plot']}")
@@ -327,6 +340,7 @@ def run_demo(
 
     Raises:
         MissingCheckpointError: ``checkpoint`` is not there (without ``train``).
+        StoppedBySignal: with ``train``, SIGINT or SIGTERM stopped the training (nothing is drawn).
     """
     from polarbev.data import NuScenesBEV, collate
     from polarbev.training import load_model
@@ -450,6 +464,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Run the demo; the exit status is 0, or 128 + the signal (130 for Ctrl-C, 143 for SIGTERM) when a
+    signal stopped ``--train``'s training."""
+    from polarbev.training.interrupt import StoppedBySignal
+
     if args.scenes < 2:
         raise SystemExit("--scenes must be >= 2 (one train and one val scene)")
     if args.steps is not None and not args.train:
@@ -458,18 +476,22 @@ def run(args: argparse.Namespace) -> int:
         raise SystemExit("--compile/--no-compile needs --train (without it nothing is trained)")
     if args.steps is not None and args.steps < 1:
         raise SystemExit(f"--steps must be >= 1, got {args.steps}")
-    result = run_demo(
-        output=Path(args.output),
-        checkpoint=Path(args.checkpoint) if args.checkpoint else SHIPPED_CHECKPOINT,
-        cache_dir=Path(args.cache_dir) if args.cache_dir else None,
-        spec=DatasetSpec(args.scenes, args.samples_per_scene, DatasetSpec().camera_size, args.seed),
-        train=args.train,
-        steps=DEFAULT_STEPS if args.steps is None else args.steps,
-        num_samples=args.samples,
-        device_name=args.device,
-        workers=args.workers,
-        compile=bool(args.compile),
-    )
+    try:
+        result = run_demo(
+            output=Path(args.output),
+            checkpoint=Path(args.checkpoint) if args.checkpoint else SHIPPED_CHECKPOINT,
+            cache_dir=Path(args.cache_dir) if args.cache_dir else None,
+            spec=DatasetSpec(args.scenes, args.samples_per_scene, DatasetSpec().camera_size, args.seed),
+            train=args.train,
+            steps=DEFAULT_STEPS if args.steps is None else args.steps,
+            num_samples=args.samples,
+            device_name=args.device,
+            workers=args.workers,
+            compile=bool(args.compile),
+        )
+    except StoppedBySignal as stopped:
+        print(f"polarbev demo: {stopped}; nothing drawn", file=sys.stderr)
+        return stopped.exit_status
     print(
         f"on {result.samples} val samples ({result.labels} labels): vehicle IoU {result.iou:.3f}, PQ {result.pq:.3f}; "
         f"{result.fps:.1f} FPS (batch 1, {result.device}); checkpoint {result.checkpoint}"

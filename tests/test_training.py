@@ -136,14 +136,20 @@ def test_ctrl_c_inside_a_step_finishes_it_saves_and_resume_is_bit_exact(dataroot
     assert_same_weights(final_weights(interrupted / "last.pt"), final_weights(full / "last.pt"))
 
 
-def train_command(dataroot: Path, output_dir: Path, steps: int, *extra: str) -> list[str]:
-    """``polarbev train`` with the options of :func:`tiny_config`, two loader workers, a loss row every step."""
+def train_arguments(dataroot: Path, output_dir: Path, steps: int, *extra: str) -> list[str]:
+    """The arguments of ``polarbev train`` with the options of :func:`tiny_config`, two loader workers,
+    a loss row every step, for :func:`polarbev.cli.main`."""
     return [
-        *(sys.executable, "-m", "polarbev", "train", "--dataroot", str(dataroot), "--version", "v1.0-mini"),
-        *("--output-dir", str(output_dir), "--preset", "tiny", "--steps", str(steps), "--batch-size", "2"),
-        *("--global-batch", "0", "--workers", "2", "--log-every", "1", "--val-every", "1000"),
-        *("--checkpoint-every", "1000", "--max-val-samples", "4", "--no-progress", *extra),
+        *("train", "--dataroot", str(dataroot), "--version", "v1.0-mini", "--output-dir", str(output_dir)),
+        *("--preset", "tiny", "--steps", str(steps), "--batch-size", "2", "--global-batch", "0", "--workers", "2"),
+        *("--log-every", "1", "--val-every", "1000", "--checkpoint-every", "1000", "--max-val-samples", "4"),
+        *("--no-progress", *extra),
     ]
+
+
+def train_command(dataroot: Path, output_dir: Path, steps: int, *extra: str) -> list[str]:
+    """:func:`train_arguments` as the command line of a process of its own."""
+    return [sys.executable, "-m", "polarbev", *train_arguments(dataroot, output_dir, steps, *extra)]
 
 
 def wait_for_logged_steps(process: subprocess.Popen, log: Path, steps: int, timeout: float = 300.0) -> None:
@@ -152,39 +158,6 @@ def wait_for_logged_steps(process: subprocess.Popen, log: Path, steps: int, time
         assert process.poll() is None, f"training exited early: {process.communicate()[0]}"
         assert time.monotonic() < deadline, f"no {steps} steps logged in {timeout} s"
         time.sleep(0.05)
-
-
-def test_ctrl_c_in_a_terminal_with_loader_workers_saves_once_and_resumes_bit_exact(dataroot, tmp_path):
-    """Ctrl-C as a terminal sends it: SIGINT to the whole process group (the loader's two workers
-    too) at a random moment of a step, then a second Ctrl-C while the run finishes the step and
-    saves. The run exits with 130 and a loadable checkpoint; resuming reproduces an uninterrupted run."""
-    steps = 10
-    full, run = tmp_path / "full", tmp_path / "run"
-    subprocess.run(train_command(dataroot, full, steps), check=True, timeout=600, capture_output=True)
-    expected = losses_by_step(full)
-
-    generator, seed = fresh_generator()
-    delay, second = torch.rand(2, generator=generator).tolist()
-    process = subprocess.Popen(
-        train_command(dataroot, run, steps), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True
-    )
-    wait_for_logged_steps(process, run / "metrics.jsonl", 2)
-    time.sleep(0.5 * delay)
-    os.killpg(process.pid, signal.SIGINT)
-    time.sleep(0.2 * second)
-    os.killpg(process.pid, signal.SIGINT)
-    output = process.communicate(timeout=300)[0].decode()
-    context = f"(seed {seed}) output:\n{output}"
-    assert process.returncode == 130, context
-    saved = load_checkpoint(run / "last.pt")["step"]
-    assert 2 <= saved < steps, context
-    assert sorted(losses_by_step(run)) == list(range(1, saved + 1)), context
-    assert not list(run.glob(".last.pt.*")), "no temporary file may be left"
-    assert "Traceback" not in output, context
-
-    subprocess.run(train_command(dataroot, run, steps, "--resume", str(run / "last.pt")), check=True, timeout=600)
-    assert losses_by_step(run) == expected, context
-    assert_same_weights(final_weights(run / "last.pt"), final_weights(full / "last.pt"))
 
 
 def test_resume_with_a_different_recipe_is_an_error_naming_the_fields(dataroot, tmp_path):

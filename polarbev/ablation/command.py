@@ -208,16 +208,17 @@ def settings_from_args(args: argparse.Namespace, device: torch.device) -> Ablati
 
 
 def run(args: argparse.Namespace) -> int:
-    """Complete the table's runs and write its reports; 0, or 130 when Ctrl-C stopped a run (resumable)."""
+    """Complete the table's runs and write its reports; 0, or 128 + the signal (130 for Ctrl-C, 143 for
+    SIGTERM) when a signal stopped a run (resumable)."""
     from polarbev.ablation.measure import run_environment
     from polarbev.ablation.plan import plan_runs
     from polarbev.ablation.report import table_markdown, table_record, write_reports
-    from polarbev.ablation.runner import Execution, Results, complete_runs
+    from polarbev.ablation.runner import Execution, Results, complete_runs, say
     from polarbev.ablation.store import find_folders
     from polarbev.ablation.tables import row_names, select_tables
-    from polarbev.cli import INTERRUPTED_STATUS
     from polarbev.filelock import LockedError, file_lock
     from polarbev.training.distributed import pick_device
+    from polarbev.training.interrupt import StoppedBySignal
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     rows = [name.strip() for name in args.rows.split(",") if name.strip()] if args.rows else None
@@ -248,9 +249,11 @@ def run(args: argparse.Namespace) -> int:
             stack.enter_context(file_lock(output / LOCK_NAME, wait=False))
         except LockedError as error:
             raise LockedError(f"{output} is in use by another polarbev ablate ({error})") from None
-        results = complete_runs(runs, find_folders(output / "runs", runs), settings, execution, report)
-    if results is None:
-        return INTERRUPTED_STATUS
+        try:
+            results = complete_runs(runs, find_folders(output / "runs", runs), settings, execution, report)
+        except StoppedBySignal as stopped:
+            say(str(stopped))
+            return stopped.exit_status
     print("\n".join(table_markdown(record) for record in records(results)))
     names = [table.name for table in tables] + ([ALL] if args.table == ALL else [])
     print(f"wrote {', '.join(str(output / f'{name}.md') for name in names)} (and the .json of each table)")

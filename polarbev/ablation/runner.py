@@ -52,8 +52,14 @@ def train_config(
 ) -> TrainConfig:
     """The TrainConfig of ``run`` in ``folder``: the base preset with the row's sections as overrides,
     validation once at the end, resumed from the folder's checkpoint when there is one, and what is
-    left of the time bound after ``trained_minutes`` of training before an interruption."""
+    left of the time bound after ``trained_minutes`` of training before an interruption.
+
+    Without a checkpoint the run starts over, replacing (``overwrite``) what an attempt killed before
+    its first save left (a metrics log): the folder is the ablation's own, under its lock, and holds
+    no result (a finished row is skipped, and a stale one replaced only with ``--retrain``).
+    """
     minutes = None if settings.minutes is None else max(settings.minutes - trained_minutes, 0.0)
+    resume = folder.checkpoint.is_file()
     return TrainConfig(
         dataroot=settings.dataroot,
         output_dir=str(folder.path),
@@ -69,7 +75,8 @@ def train_config(
         max_minutes=minutes,
         max_val_samples=settings.max_val_samples,
         seed=settings.seed,
-        resume=str(folder.checkpoint) if folder.checkpoint.is_file() else None,
+        resume=str(folder.checkpoint) if resume else None,
+        overwrite=not resume,
         device=execution.device,
         compile=execution.compile,
         progress=execution.progress,
@@ -114,13 +121,16 @@ def training_record(training: dict[str, Any], trained_minutes: float) -> dict[st
     }
 
 
-def complete_run(run: Run, folder: RunFolder, settings: AblationSettings, execution: Execution) -> dict | None:
+def complete_run(run: Run, folder: RunFolder, settings: AblationSettings, execution: Execution) -> dict:
     """The result of ``run``: read from its folder when it finished under ``settings``, else trained
     (resumed from its checkpoint when one is there), scored, timed and written to ``result.json``.
 
-    None when Ctrl-C stopped the training (its checkpoint is saved; the next call resumes it).
+    Raises:
+        StoppedBySignal: SIGINT or SIGTERM stopped the training (its checkpoint is saved; the next
+            call resumes it).
     """
     from polarbev.training import load_model, train
+    from polarbev.training.interrupt import StoppedBySignal
 
     wanted = settings.for_run(run.config)
     tag = f"{run.name} (rows {', '.join(run.rows)})"
@@ -138,7 +148,11 @@ def complete_run(run: Run, folder: RunFolder, settings: AblationSettings, execut
     trained_minutes += training["elapsed_s"] / 60
     folder.start(wanted, trained_minutes)
     if training["stopped"] == "interrupted":
-        return None
+        raise StoppedBySignal(
+            training["stop_signal"],
+            f"{run.name}: stopped by {training['stop_signal']} after step {training['step']}; its checkpoint is "
+            "saved, run the same command again to resume",
+        )
     scores = validation_scores(training["validation"], run.config)
     model = load_model(training["checkpoint"], device)
     params = parameter_count(model)
@@ -170,9 +184,9 @@ def complete_runs(
     settings: AblationSettings,
     execution: Execution,
     after_each: Callable[[Results], None],
-) -> Results | None:
+) -> Results:
     """Complete every run in order (see :func:`complete_run`), calling ``after_each`` with the results
-    so far after each; the results, or None when Ctrl-C stopped a run's training.
+    so far after each; the results. A signal that stops a run's training raises ``StoppedBySignal``.
 
     Every folder's stored settings are checked first (:func:`stale_folders`), so a conflict is
     reported before anything trains; with ``execution.retrain`` the stale folders are deleted.
@@ -183,10 +197,6 @@ def complete_runs(
     results: Results = {}
     for index, (run, folder) in enumerate(zip(runs, folders, strict=True), start=1):
         say(f"run {index}/{len(runs)}: {run.name}")
-        result = complete_run(run, folder, settings, execution)
-        if result is None:
-            say(f"{run.name}: interrupted; its checkpoint is saved, run the same command again to resume")
-            return None
-        results[run.name] = result
+        results[run.name] = complete_run(run, folder, settings, execution)
         after_each(results)
     return results

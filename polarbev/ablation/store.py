@@ -18,7 +18,7 @@ from polarbev.ablation.plan import Run
 from polarbev.atomic import atomic_write_text
 from polarbev.config import PolarBEVConfig
 from polarbev.training.config import Precision
-from polarbev.training.loop import CHECKPOINT_NAME
+from polarbev.training.run_folder import CHECKPOINT_NAME
 
 SETTINGS_NAME = "settings.json"
 RESULT_NAME = "result.json"

@@ -53,6 +53,8 @@ class TrainConfig:
         max_minutes: stop (and save) after this wall time, None = no bound.
         resume: a checkpoint to continue from exactly (model, optimiser, schedule, scaler,
             step, data position, random state).
+        overwrite: replace the run already in ``output_dir`` (its checkpoint, metrics log and curves)
+            instead of refusing to start (:func:`polarbev.training.run_folder.check_run_folder`).
         compile: run the step's forward and loss through ``torch.compile``
             (:class:`polarbev.training.step.TrainingStep`); None: on CUDA devices, not on the CPU.
             A resume may change it.
@@ -81,6 +83,7 @@ class TrainConfig:
     max_val_samples: int | None = None
     seed: int = 0
     resume: str | None = None
+    overwrite: bool = False
     device: str = "auto"
     compile: bool | None = None
     progress: bool = True

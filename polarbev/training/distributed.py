@@ -62,6 +62,15 @@ def init_distributed(device_name: str = "auto") -> DistributedContext:
     return DistributedContext(rank, world_size, local_rank, device)
 
 
+def max_over_ranks(value: int, device: torch.device) -> int:
+    """The largest of every rank's ``value`` (one all-reduce on ``device``); ``value`` in one process."""
+    if not (dist.is_available() and dist.is_initialized()):
+        return value
+    reduced = torch.tensor(value, dtype=torch.int64, device=device)
+    dist.all_reduce(reduced, op=dist.ReduceOp.MAX)
+    return int(reduced.item())
+
+
 def shutdown_distributed() -> None:
     if dist.is_available() and dist.is_initialized():
         dist.destroy_process_group()

@@ -6,6 +6,7 @@ import contextlib
 import itertools
 import logging
 import math
+import signal
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -18,23 +19,37 @@ from tqdm.auto import tqdm
 
 from polarbev.atomic import remove_stale_temporaries
 from polarbev.config import PolarBEVConfig, apply_overrides, preset
+from polarbev.errors import DiskFullError
 from polarbev.filelock import LockedError, file_lock
 from polarbev.losses import PolarBEVLoss
 from polarbev.model import PolarBEV
 from polarbev.training.checkpoint import load_checkpoint, save_checkpoint
 from polarbev.training.config import RESUME_FIXED_FIELDS, TrainConfig
 from polarbev.training.data import build_datasets, evaluation_batches
-from polarbev.training.distributed import DistributedContext, init_distributed, shutdown_distributed, wrap_for_training
+from polarbev.training.distributed import (
+    DistributedContext,
+    init_distributed,
+    max_over_ranks,
+    shutdown_distributed,
+    wrap_for_training,
+)
 from polarbev.training.evaluation import evaluate
 from polarbev.training.interrupt import StopRequest, ignore_interrupts
 from polarbev.training.metrics_log import MetricsLog
+from polarbev.training.run_folder import (
+    CHECKPOINT_NAME,
+    METRICS_NAME,
+    PLOT_NAME,
+    check_run_folder,
+    continues_in_place,
+    remove_old_run,
+)
 from polarbev.training.sampler import ResumableShardedSampler
 from polarbev.training.state import capture_rng_state, restore_rng_state, seed_everything
 from polarbev.training.step import TrainingStep
 
 LOGGER = logging.getLogger(__name__)
 
-CHECKPOINT_NAME = "last.pt"
 LOCK_NAME = ".polarbev-train.lock"
 """Held by the process that writes an output folder, for the whole run."""
 PLOTTED_TRAINING_KEYS = ("total", "segmentation", "centerness", "offset", "lr", "samples_per_s")
@@ -159,6 +174,8 @@ class Trainer:
         self.context = context
         self.device = context.device
         self.output_dir = Path(cfg.output_dir)
+        if context.is_main:
+            check_run_folder(cfg)
         resume_state = load_checkpoint(cfg.resume) if cfg.resume else None
         if resume_state:
             check_resumable(cfg, resume_state)
@@ -195,18 +212,20 @@ class Trainer:
         self.optimizer, self.scheduler, self.scaler = self.step.optimizer, self.step.scheduler, self.step.scaler
         self.position = Position()
         self.pending = PendingMetrics(context.distributed)
-        self.log = MetricsLog(self.output_dir / "metrics.jsonl")
+        self.log = MetricsLog(self.output_dir / METRICS_NAME)
         self.last_validation: dict[str, dict[str, float]] = {}
         self.validated_step: int | None = None
         self.saved_step: int | None = None
         self.stop = StopRequest()
+        self.stop_signal: str | None = None
         if context.is_main:
-            for stale in remove_stale_temporaries(self.output_dir / CHECKPOINT_NAME):
-                LOGGER.info("removed %s, left by a save that was killed", stale)
+            for name in (CHECKPOINT_NAME, METRICS_NAME):
+                for stale in remove_stale_temporaries(self.output_dir / name):
+                    LOGGER.info("removed %s, left by a save that was killed", stale)
+            if not continues_in_place(cfg):
+                remove_old_run(self.output_dir)
         if resume_state:
             self._restore(resume_state)
-        elif context.is_main and self.log.path.exists():
-            self.log.path.unlink()
 
     # -- checkpoints ---------------------------------------------------------------------
 
@@ -296,19 +315,23 @@ class Trainer:
         return results
 
     def stop_agreed(self) -> bool:
-        """Whether Ctrl-C asked this run to stop now, after the step just done.
+        """Whether SIGINT or SIGTERM asked this run to stop now, after the step just done; sets
+        :attr:`stop_signal` to the signal's name.
 
-        One process: the flag, every step. Under DDP all ranks must stop at the same step, so the
-        flags are max-reduced, at log steps only (a collective costs a device sync): a run under
-        ``torchrun`` stops within ``log_every`` steps of the Ctrl-C.
+        One process: the flag, every step. Under DDP all ranks must stop at the same step, and with
+        the same exit status, so the signal numbers (0: none) are max-reduced, at log steps only (a
+        collective costs a device sync): a run under ``torchrun`` stops within ``log_every`` steps
+        of the signal, every rank naming SIGTERM if any rank got it.
         """
         if not self.context.distributed:
-            return self.stop.requested
+            self.stop_signal = self.stop.signal
+            return self.stop_signal is not None
         if self.position.step % self.cfg.log_every:
             return False
-        flag = torch.tensor(float(self.stop.requested), device=self.device)
-        torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
-        return bool(flag.item())
+        local = signal.Signals[self.stop.signal] if self.stop.signal else 0
+        agreed = max_over_ranks(local, self.device)
+        self.stop_signal = signal.Signals(agreed).name if agreed else None
+        return self.stop_signal is not None
 
     def run(self) -> dict[str, Any]:
         """Train up to ``cfg.steps``, logging, validating and saving on their intervals; see :func:`train`.
@@ -318,10 +341,14 @@ class Trainer:
         and at the end, so a non-finite loss stops the run with ``FloatingPointError`` within
         ``log_every`` steps and is never saved.
 
-        Ctrl-C (SIGINT) lets the step in flight finish, skips the validation due (or cuts one in
-        progress short, unrecorded), saves the checkpoint and returns with ``stopped`` =
-        "interrupted"; resuming from that checkpoint continues exactly. Further Ctrl-C while
-        finishing or saving is noted and ignored.
+        Ctrl-C (SIGINT) or SIGTERM lets the step in flight finish, skips the validation due (or cuts
+        one in progress short, unrecorded), saves the checkpoint and returns with ``stopped`` =
+        "interrupted" and ``stop_signal`` naming the signal; resuming from that checkpoint continues
+        exactly. Further signals while finishing or saving are noted and ignored.
+
+        Raises:
+            DiskFullError: a checkpoint, metrics row or plot could not be written for want of space;
+                the previous checkpoint is intact and the message says how to resume from it.
         """
         cfg = self.cfg
         batches = training_batches(self.loader, self.sampler, self.position)
@@ -336,7 +363,7 @@ class Trainer:
             torch.cuda.reset_peak_memory_stats(self.device)
         started = time.monotonic()
         stopped = "finished"
-        with self.stop:
+        with self.stop, self._resumable_on_full_disk():
             while self.position.step < cfg.steps:
                 if cfg.max_minutes is not None and time.monotonic() - started > 60 * cfg.max_minutes:
                     stopped = "time limit"
@@ -363,11 +390,14 @@ class Trainer:
                 self.save()
         checkpoint = self.output_dir / CHECKPOINT_NAME if self.context.is_main else None
         if stopped == "interrupted" and self.context.is_main:
-            LOGGER.warning("interrupted after step %d; saved %s (continue: --resume)", self.position.step, checkpoint)
-        plot = self._plot()
+            step, name = self.position.step, self.stop_signal
+            LOGGER.warning("%s: stopped after step %d; saved %s (continue: --resume)", name, step, checkpoint)
+        with self._resumable_on_full_disk():
+            plot = self._plot()
         return {
             "step": self.position.step,
             "stopped": stopped,
+            "stop_signal": self.stop_signal if stopped == "interrupted" else None,
             "elapsed_s": time.monotonic() - started,
             "peak_memory_per_sample_mib": self.peak_memory_per_sample_mib(),
             "compiled": self.step.compiled,
@@ -376,6 +406,21 @@ class Trainer:
             "log": str(self.log.path),
             "plot": str(plot) if plot else None,
         }
+
+    @contextlib.contextmanager
+    def _resumable_on_full_disk(self) -> Iterator[None]:
+        """Within the block, a :class:`DiskFullError` (a save, a metrics row, the plot) is raised again
+        with the step the run stopped after and how to continue it from the checkpoint left intact."""
+        try:
+            yield
+        except DiskFullError as error:
+            checkpoint = self.output_dir / CHECKPOINT_NAME
+            if checkpoint.is_file():
+                note = f"continue from the checkpoint saved before with --resume {checkpoint} once space is freed"
+            else:
+                note = "no checkpoint of the run was saved"
+            error.args = (f"{error}; training stopped after step {self.position.step}: {note}",)
+            raise
 
     def peak_memory_per_sample_mib(self) -> float | None:
         """The most GPU memory allocated so far in :meth:`run` (weights, optimiser state, activations
@@ -415,7 +460,7 @@ class Trainer:
         keys += sorted(key for key in logged if key.startswith("val/") and key.endswith(("/iou", "/pq")))
         if not keys:
             return None
-        return Path(plot_training_curves(rows, self.output_dir / "training_curves.png", keys=keys))
+        return Path(plot_training_curves(rows, self.output_dir / PLOT_NAME, keys=keys))
 
 
 TRAINING_STATE = ("train", "criterion", "optimizer", "scheduler", "scaler", "positions", "rng")
@@ -469,7 +514,11 @@ def lock_output_folder(stack: contextlib.ExitStack, output_dir: Path) -> None:
 def train(cfg: TrainConfig) -> dict[str, Any]:
     """Train (or resume) one run; under ``torchrun`` every process calls this.
 
-    Returns the final step, why it stopped ("finished" / "time limit" / "interrupted"), the validation scores,
+    A new run into a folder that holds a run is refused (:func:`polarbev.training.run_folder.check_run_folder`;
+    again under the folder's lock, by :class:`Trainer`), unless ``cfg.overwrite``.
+
+    Returns the final step, why it stopped ("finished" / "time limit" / "interrupted") and, when a signal
+    stopped it, ``stop_signal`` ("SIGINT" / "SIGTERM"; else None), the validation scores,
     the peak GPU memory per sample (:meth:`Trainer.peak_memory_per_sample_mib`), whether the step was
     ``compiled`` (:class:`polarbev.training.step.TrainingStep`), and the paths of the
     checkpoint, metrics log and curve plot (None on ranks > 0).
@@ -478,6 +527,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     try:
         with contextlib.ExitStack() as stack:
             if context.is_main:
+                check_run_folder(cfg)  # before the lock file is made: a refused run touches nothing
                 lock_output_folder(stack, Path(cfg.output_dir))
             return Trainer(cfg, context).run()
     finally:

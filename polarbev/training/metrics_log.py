@@ -1,4 +1,4 @@
-"""The metrics log of a run: one JSON object per line, appended and flushed as it goes."""
+"""The metrics log of a run: one JSON object per line, appended as it goes, each line whole or not at all."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from polarbev.atomic import atomic_write_text
+from polarbev.atomic import atomic_append_text, atomic_write_text
 
 
 class MetricsLog:
@@ -17,9 +17,12 @@ class MetricsLog:
         self.path.parent.mkdir(parents=True, exist_ok=True)
 
     def write(self, row: dict[str, Any]) -> None:
-        with self.path.open("a", encoding="utf-8") as file:
-            file.write(json.dumps(row, sort_keys=True) + "\n")
-            file.flush()
+        """Append ``row`` as one line.
+
+        Raises:
+            DiskFullError: no space (or quota) for the line; the log is left as it was.
+        """
+        atomic_append_text(self.path, json.dumps(row, sort_keys=True) + "\n")
 
     def rows(self) -> list[dict[str, Any]]:
         """The complete rows; a last line without its newline (a write cut off by a kill) is left out."""

@@ -156,6 +156,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "schedule, precision, seed, ...) come from it (default: a new run)",
     )
     parser.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace the run already in --output-dir (its last.pt, metrics.jsonl and curves; default: refuse to "
+        "start over a saved run)",
+    )
+    parser.add_argument(
         "--compile",
         action=argparse.BooleanOptionalAction,
         default=None,
@@ -290,6 +296,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         max_minutes=args.max_minutes,
         max_val_samples=args.max_val_samples,
         resume=args.resume,
+        overwrite=args.overwrite,
         device=args.device,
         compile=args.compile,
         progress=not args.no_progress,
@@ -298,16 +305,24 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Train; the exit status is 0, or 130 (as for Ctrl-C) when Ctrl-C stopped the run after saving it."""
-    from polarbev.cli import INTERRUPTED_STATUS
+    """Train; the exit status is 0, or 128 + the signal (130 for Ctrl-C, 143 for SIGTERM) when a signal
+    stopped the run after saving it.
+
+    A new run into a folder that holds a run is refused first, before anything is loaded
+    (:func:`polarbev.training.run_folder.check_run_folder`).
+    """
     from polarbev.data.nuscenes_dataset import check_dataroot
     from polarbev.training.evaluation import format_results
+    from polarbev.training.interrupt import exit_status
     from polarbev.training.loop import build_model_config, train
+    from polarbev.training.run_folder import check_run_folder
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     cfg = config_from_args(args)
-    check_dataroot(cfg.dataroot, cfg.version)
     main_rank = os.environ.get("RANK", "0") == "0"
+    if main_rank:
+        check_run_folder(cfg)
+    check_dataroot(cfg.dataroot, cfg.version)
     if not args.resume:
         model = build_model_config(cfg).model
         prepare_encoder_start(model.pretrained_encoder, model.encoder_name)
@@ -323,4 +338,4 @@ def run(args: argparse.Namespace) -> int:
         if result["validation"]:
             print(format_results(result["validation"]))
         print(json.dumps({key: value for key, value in result.items() if key != "validation"}, indent=2))
-    return INTERRUPTED_STATUS if result["stopped"] == "interrupted" else 0
+    return exit_status(result["stop_signal"]) if result["stopped"] == "interrupted" else 0
