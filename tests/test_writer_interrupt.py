@@ -196,7 +196,9 @@ def test_ctrl_c_while_the_first_demo_writes_its_dataset_frees_the_cache(tmp_path
     workers = wait_until_writing(process.pid, dataroot)
     os.killpg(process.pid, signal.SIGINT)
     stopped_within(process)
-    assert process.exitcode == 130, (tmp_path / "log" / "stderr").read_text()
+    err = (tmp_path / "log" / "stderr").read_text()
+    assert process.exitcode == 130, err
+    assert err.endswith("polarbev demo: interrupted\n"), err
     assert_left_nothing(workers, dataroot)
     with file_lock(cache / "synthetic-demo" / f"{DEMO_SPEC.key}.lock", wait=False):
         pass
@@ -263,3 +265,17 @@ def test_a_finished_write_replaces_its_files_keeps_others_and_removes_stale_part
     write_synthetic_dataset(root, **TINY)
     assert sorted(path.name for path in root.iterdir()) == ["maps", "notes.txt", "samples", "v1.0-mini"]
     assert len(json.loads((root / "v1.0-mini" / "sample.json").read_text())) == 1
+
+
+def test_a_forked_child_does_not_keep_its_parents_lock(tmp_path: Path) -> None:
+    """A worker forked while the demo holds its cache lock (and outliving it) must not keep the lock."""
+    lock = tmp_path / "dataset.lock"
+    with file_lock(lock):
+        child = multiprocessing.get_context("fork").Process(target=time.sleep, args=(60,), daemon=True)
+        child.start()
+    try:
+        with file_lock(lock, wait=False):
+            assert child.is_alive()
+    finally:
+        child.kill()
+        child.join()
