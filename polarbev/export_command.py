@@ -21,11 +21,10 @@ CHECK_MIN_IOU = 0.99
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from torch.onnx._constants import ONNX_MAX_OPSET
+    from polarbev.export import DEFAULT_OPSET, MIN_OPSET, supported_opsets
 
-    from polarbev.export import DEFAULT_OPSET
-
-    opset = Number(int, low=16, high=ONNX_MAX_OPSET)  # GridSample needs 16; the newest torch.onnx writes
+    opsets = supported_opsets("dynamo")  # the wider range; export_onnx refuses the newest ones for torchscript
+    opset = Number(int, low=opsets.start, high=opsets.stop - 1)
 
     source = parser.add_mutually_exclusive_group()
     source.add_argument(
@@ -44,8 +43,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--opset",
         type=opset,
         default=DEFAULT_OPSET,
-        help=f"ONNX opset, {opset.low}..{opset.high} (GridSample needs 16; {opset.high} is the newest this torch.onnx "
-        "writes) (default: %(default)s)",
+        help=f"ONNX opset, {opset.low}..{opset.high} (GridSample needs {MIN_OPSET}; the torchscript exporter "
+        f"stops at {supported_opsets('torchscript').stop - 1}) (default: %(default)s)",
     )
     parser.add_argument(
         "--torch-export",
