@@ -30,6 +30,7 @@ import pytest
 from polarbev import cli
 from polarbev.data.synthetic.staging import STAGING_PREFIX
 from polarbev.demo import WAITING_MESSAGE, DatasetSpec, ensure_dataset
+from polarbev.errors import DiskFullError
 from polarbev.filelock import file_lock
 
 pytestmark = [
@@ -233,23 +234,40 @@ def test_a_demo_waiting_on_a_writer_whose_worker_died_writes_the_dataset(tmp_pat
 TINY = {"num_scenes": 1, "samples_per_scene": 1, "image_size": (64, 36), "progress": False}
 
 
-def test_an_error_in_a_worker_leaves_the_folder_as_it_was(tmp_path: Path, monkeypatch) -> None:
+@pytest.mark.parametrize(
+    ("code", "reported"),
+    [
+        pytest.param(
+            errno.ENOSPC,
+            r"disk full: writing .*\.jpg failed \(No space left on device; .* free on its file system\); ",
+            id="disk-full",
+        ),
+        pytest.param(errno.EACCES, "Permission denied", id="permission-denied"),
+    ],
+)
+def test_an_error_in_a_worker_leaves_the_folder_as_it_was(
+    tmp_path: Path, monkeypatch, code: int, reported: str
+) -> None:
     from polarbev.data.synthetic import writer
 
-    def disk_full(path: Path, image, parameters=()) -> None:
-        raise OSError(errno.ENOSPC, "No space left on device", str(path))
+    def failing_write(path: Path, image, parameters=()) -> None:
+        if path.suffix == ".jpg":
+            raise OSError(code, os.strerror(code), str(path))
+        path.write_bytes(b"")
 
     root = tmp_path / "data"
     root.mkdir()
     (root / "notes.txt").write_text("the user's")
-    monkeypatch.setattr(writer, "_write_image", disk_full)  # the forked workers inherit it
-    with pytest.raises(OSError, match="No space left on device") as raised:
+    monkeypatch.setattr(writer, "_write_image", failing_write)  # the forked workers inherit it
+    with pytest.raises(OSError, match=reported) as raised:
         writer.write_synthetic_dataset(root, **TINY, workers=2)
-    assert raised.value.errno == errno.ENOSPC
-    assert any(
-        re.match(r"raised in worker process \d+ while writing scene-0061 samples 0..0", note)
-        for note in raised.value.__notes__
-    )
+    assert raised.value.errno == code
+    if code == errno.ENOSPC:
+        assert isinstance(raised.value, DiskFullError)
+        assert str(raised.value).endswith(f"; nothing was written to {root}")
+    worker_error = raised.value.__cause__ or raised.value
+    notes = getattr(worker_error, "__notes__", [])
+    assert any(re.match(r"raised in worker process \d+ while writing scene-0061 samples 0..0:\n", n) for n in notes)
     assert sorted(path.name for path in root.iterdir()) == ["notes.txt"]
 
 

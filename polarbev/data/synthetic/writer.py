@@ -25,6 +25,7 @@ from nuscenes.utils.splits import create_splits_scenes
 from pyquaternion import Quaternion
 from tqdm import tqdm
 
+from polarbev.atomic import disk_full_cause, disk_full_error
 from polarbev.data.nuscenes_names import LIDAR_CHANNEL
 from polarbev.data.synthetic.ground import drivable_mask, ground_texture
 from polarbev.data.synthetic.lidar import lidar_sweep
@@ -364,6 +365,7 @@ def write_synthetic_dataset(
     Raises:
         WorkerError: a worker process died (killed, e.g. by the out-of-memory killer); the message
             names its pid, the signal and the scene and samples it was writing.
+        DiskFullError: a write failed for want of space or quota (the message names the file).
     """
     width, height = (int(v) for v in image_size)
     if width < 16 or height < 16:
@@ -378,17 +380,31 @@ def write_synthetic_dataset(
         try:
             _write_dataset(staging, plans, Tokens(seed), (width, height), workers, progress)
         except BaseException as error:
+            failure = _failure(error, root)  # before the partial copy goes: the free space then is the one that failed
             with stop_signals_deferred():
                 discard(staging, root, remove_root=created)
-            untouched = f"nothing was written to {root}"
-            if isinstance(error, WorkerError):
-                raise WorkerError(f"{error}; {untouched}") from error
+            if failure is not None:
+                raise failure from error
             if isinstance(error, (KeyboardInterrupt, SystemExit)):
-                print(f"stopped writing the synthetic dataset: {untouched}", file=sys.stderr, flush=True)
+                print(f"stopped writing the synthetic dataset: {_UNTOUCHED.format(root=root)}", file=sys.stderr)
             raise
         with stop_signals_deferred():
             publish(staging, root, VERSION)
     return root
+
+
+_UNTOUCHED = "nothing was written to {root}"
+
+
+def _failure(error: BaseException, root: Path) -> Exception | None:
+    """The one-line error to report for a write of ``root`` that ``error`` stopped (a full disk, a dead
+    worker), saying that ``root`` is untouched; None to re-raise ``error`` itself."""
+    cause = disk_full_cause(error)
+    if cause is not None:
+        return disk_full_error(Path(cause.filename) if cause.filename else root, cause, _UNTOUCHED.format(root=root))
+    if isinstance(error, WorkerError):
+        return WorkerError(f"{error}; {_UNTOUCHED.format(root=root)}")
+    return None
 
 
 def _write_dataset(
