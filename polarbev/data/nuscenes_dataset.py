@@ -28,9 +28,10 @@ from polarbev.data.tables import (
     CAMERA_FIELDS,
     Record,
     check_dataroot,
-    check_record,
+    check_fields,
     check_tables,
     devkit_table_path,
+    follow,
     get_record,
     load_devkit,
 )
@@ -86,7 +87,7 @@ def split_scene_names(version: str, split: str) -> set[str]:
 
 def _annotation_boxes(nusc: NuScenes, sample: Record, bev_from_world: np.ndarray) -> BEVBoxes:
     """The sample's annotations as footprints in the BEV frame."""
-    referrer = f"sample {sample['token']} (its annotations)"
+    referrer = f"sample.json record {sample['token']} (its annotations)"
     records = [get_record(nusc, "sample_annotation", token, referrer) for token in sample["anns"]]
     if not records:
         return BEVBoxes(np.zeros((0, 4, 2)), (), np.zeros(0, np.int64))
@@ -117,28 +118,25 @@ def index_sample(nusc: NuScenes, sample: Record) -> SampleEntry:
     token = sample["token"]
     missing = [channel for channel in (*CAMERA_NAMES, LIDAR_CHANNEL) if channel not in sample["data"]]
     if missing:
-        scene = get_record(nusc, "scene", sample["scene_token"], f"sample {token} (scene_token)")["name"]
+        scene = follow(nusc, "sample", sample, "scene_token", "scene")["name"]
         raise DatasetError(
-            f"{devkit_table_path(nusc, 'sample_data')}: sample {token} of scene {scene} has no keyframe "
-            f"sample_data for {missing} "
-            f"(it has {sorted(sample['data'])}); NuScenesBEV needs {list(CAMERA_NAMES)} and {LIDAR_CHANNEL}"
+            f"{devkit_table_path(nusc, 'sample_data')}: sample {token} of scene {scene} has no keyframe sample_data "
+            f"for {missing} (it has {sorted(sample['data'])}); NuScenesBEV needs {list(CAMERA_NAMES)} and "
+            f"{LIDAR_CHANNEL}"
         )
     data = {
-        channel: get_record(nusc, "sample_data", sample["data"][channel], f"sample {token} ({channel})")
+        channel: get_record(nusc, "sample_data", sample["data"][channel], f"sample.json record {token} ({channel})")
         for channel in (*CAMERA_NAMES, LIDAR_CHANNEL)
     }
     poses = {
-        channel: get_record(nusc, "ego_pose", record["ego_pose_token"], f"sample_data {record['token']}")
-        for channel, record in data.items()
+        channel: follow(nusc, "sample_data", record, "ego_pose_token", "ego_pose") for channel, record in data.items()
     }
     calibrations = []
     for channel in CAMERA_NAMES:
         record = data[channel]
-        check_record(devkit_table_path(nusc, "sample_data"), record, CAMERA_FIELDS["sample_data"])
-        calibration = get_record(
-            nusc, "calibrated_sensor", record["calibrated_sensor_token"], f"sample_data {record['token']}"
-        )
-        check_record(devkit_table_path(nusc, "calibrated_sensor"), calibration, CAMERA_FIELDS["calibrated_sensor"])
+        check_fields(nusc, "sample_data", record, CAMERA_FIELDS["sample_data"])
+        calibration = follow(nusc, "sample_data", record, "calibrated_sensor_token", "calibrated_sensor")
+        check_fields(nusc, "calibrated_sensor", calibration, CAMERA_FIELDS["calibrated_sensor"])
         calibrations.append(calibration)
     lidar_pose = poses[LIDAR_CHANNEL]
     world_from_bev = flat_pose_matrix(lidar_pose["translation"], lidar_pose["rotation"])
@@ -166,16 +164,16 @@ def scene_samples(nusc: NuScenes, scene: Record) -> list[Record]:
     ``DatasetError`` names a token of no record and a ``next`` that leads back into the scene."""
     samples: list[Record] = []
     seen: set[str] = set()
-    token, referrer = scene["first_sample_token"], f"scene {scene['name']} (first_sample_token)"
-    while token:
-        if token in seen:
+    record, table, field = scene, "scene", "first_sample_token"
+    while record[field]:
+        if record[field] in seen:
             raise DatasetError(
-                f"{devkit_table_path(nusc, 'sample')}: {referrer} is {token!r}, a sample already in scene "
-                f"{scene['name']}; expected the samples to form a chain, not a loop"
+                f"{devkit_table_path(nusc, table)}: record {record['token']}: field {field!r} is {record[field]!r}, "
+                f"a sample already in scene {scene['name']}; expected the samples to form a chain, not a loop"
             )
-        seen.add(token)
-        samples.append(get_record(nusc, "sample", token, referrer))
-        token, referrer = samples[-1]["next"], f"sample {token} (next)"
+        seen.add(record[field])
+        samples.append(follow(nusc, table, record, field, "sample"))
+        record, table, field = samples[-1], "sample", "next"
     return samples
 
 

@@ -112,7 +112,6 @@ REFERENCES: tuple[tuple[str, str, str], ...] = (
     ("instance", "category_token", "category"),
     ("calibrated_sensor", "sensor_token", "sensor"),
     ("scene", "first_sample_token", "sample"),
-    ("sample", "scene_token", "scene"),
     ("sample", "next", "sample"),
     ("sample_data", "sample_token", "sample"),
     ("sample_data", "ego_pose_token", "ego_pose"),
@@ -177,19 +176,33 @@ def check_record(path: Path, record: Any, fields: Mapping[str, FieldKind], index
 def get_record(nusc: NuScenes, table: str, token: str, referrer: str) -> Record:
     """The record of ``table`` with ``token``, checked against :data:`RECORD_FIELDS`.
 
-    ``referrer`` says where the token came from (e.g. ``"sample_data 83ec... field ego_pose_token"``);
+    ``referrer`` says where the token came from (e.g. ``"sample_data.json record 83ec... field 'ego_pose_token'"``);
     :class:`DatasetError` names the table file, the token and the referrer when no record has it.
     """
     try:
         record = nusc.get(table, token)
     except (KeyError, TypeError):
+        missing = f"no record has token {token!r}, which {referrer} names"
+        for index, candidate in enumerate(getattr(nusc, table)):  # a record whose token is broken explains it
+            fault = record_fault(candidate, {"token": TEXT})
+            if fault is not None:
+                raise DatasetError(f"{devkit_table_path(nusc, table)}: record #{index}: {fault} ({missing})") from None
         raise DatasetError(
-            f"{devkit_table_path(nusc, table)}: no record has token {token!r}, which {referrer} names; "
-            f"expected the token of a {table} record"
+            f"{devkit_table_path(nusc, table)}: {missing}; expected the token of a record of {table}.json"
         ) from None
-    if record_fault(record, RECORD_FIELDS[table]) is not None:
-        check_record(devkit_table_path(nusc, table), record, RECORD_FIELDS[table])
+    check_fields(nusc, table, record, RECORD_FIELDS[table])
     return record
+
+
+def check_fields(nusc: NuScenes, table: str, record: Record, fields: Mapping[str, FieldKind]) -> None:
+    """:func:`check_record` of a record the devkit holds, naming its file and index only on a fault."""
+    if record_fault(record, fields) is not None:
+        check_record(devkit_table_path(nusc, table), record, fields, nusc.getind(table, record["token"]))
+
+
+def follow(nusc: NuScenes, table: str, record: Record, field: str, target: str) -> Record:
+    """The ``target`` record whose token ``record`` (of ``table``) holds in ``field``, via :func:`get_record`."""
+    return get_record(nusc, target, record[field], f"{table}.json record {record['token']} field {field!r}")
 
 
 def table_fault(table: str, records: Any) -> str | None:
@@ -249,7 +262,7 @@ def parse_fault(path: Path, text: str, error: json.JSONDecodeError) -> str:
     if not text.strip():
         return f"{path}: the file is empty ({len(text)} characters); expected a JSON list of records"
     return (
-        f"{path}: not valid JSON: {error.msg} at line {error.lineno} column {error.colno} (character {error.pos} "
+        f"{path}: not valid JSON ({error.msg}: line {error.lineno} column {error.colno}, character {error.pos} "
         f"of {len(text)}; is the file cut short?); expected a JSON list of records"
     )
 
@@ -300,7 +313,7 @@ def diagnose_tables(folder: Path) -> None:
             if record[field] and record[field] not in tokens[target]:
                 raise DatasetError(
                     f"{folder / table}.json: record {record['token']}: field {field!r} is {record[field]!r}, "
-                    f"which names no record of {target}.json; expected the token of a {target} record"
+                    f"which names no record of {target}.json; expected the token of one of its records"
                 )
     mapped = {token for record in tables["map"] for token in record["log_tokens"]}
     for record in tables["log"]:

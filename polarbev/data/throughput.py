@@ -34,7 +34,10 @@ def sample_breakdown(dataset: NuScenesBEV, count: int) -> dict[str, float]:
         entry = dataset.entries[index]
         dataset[index]
         totals["total"] += _seconds(dataset.__getitem__, index)
-        totals["images"] += sum(_seconds(load_image, path, dataset.image) for path in entry.image_paths)
+        totals["images"] += sum(
+            _seconds(load_image, path, dataset.image, size)
+            for path, size in zip(entry.image_paths, entry.image_sizes, strict=True)
+        )
         for name, (grid, mode) in dataset.label_sets.items():
             totals[f"labels {name}"] += _seconds(rasterise, entry.boxes, grid, mode)
     per_sample = {key: 1e3 * value / count for key, value in totals.items()}
