@@ -13,6 +13,11 @@ frustum on the polar grid.
 
 ``away_from_the_relu_kink`` keeps a ring convolution's ReLU decisions out of rounding's reach, so
 that gradients through its ReLU can be compared across precisions.
+
+``polar_sample_tolerances``, ``polar_to_cartesian_tolerances`` and ``ring_conv2d_tolerances`` give
+each output of a kernel its elementwise bound against the float64 reference
+(:mod:`polarbev.ops.tolerance`): the terms each element sums, counted per element, and their
+magnitude, from the reference on the absolute values of the inputs.
 """
 
 from __future__ import annotations
@@ -26,8 +31,12 @@ import torch
 
 from polarbev import runtime
 from polarbev.geometry import ring_rig_lidar2img
+from polarbev.ops.tolerance import UNIT_ROUNDOFF, Tolerance, rounding_tolerance
 from polarbev.reference.depth_splat import SplatIntervals, splat_intervals
-from polarbev.reference.polar_sample import MIN_DEPTH, project_points
+from polarbev.reference.polar_sample import MIN_DEPTH, project_points, visibility_mask
+from polarbev.reference.polar_sample import polar_sample as polar_sample_reference
+from polarbev.reference.polar_to_cartesian import bilinear_taps
+from polarbev.reference.polar_to_cartesian import polar_to_cartesian as polar_to_cartesian_reference
 from polarbev.reference.ring_conv2d import ring_conv2d as ring_conv2d_reference
 
 
@@ -353,6 +362,143 @@ def relative_error(out: torch.Tensor, ref: torch.Tensor) -> float:
     """‖out − ref‖ / ‖ref‖ in float64 (NaN anywhere in ``out`` gives NaN)."""
     out, ref = out.double().cpu(), ref.double().cpu()
     return float((out - ref).norm() / ref.norm().clamp_min(1e-300))
+
+
+GEOMETRY_AMPLIFICATION = 2.0**10
+"""G of the float32 projections and sample indices (floor ``G u_fp32 max|ref|``, see
+:func:`polarbev.ops.tolerance.rounding_tolerance`). ``u = (u d) / d`` rounds ``u d`` (up to
+(f + c_x) r ~ 530 px x r for points r metres out, at depths d >= r cos 40 deg) to about
+3 x 530 / cos 40 deg ~ 2^11 u_fp32 pixels, 2^8 of a feature pixel at stride 8; a bilinear tap weight moves
+by twice that. Measured: the float32 reference against float64 at the GPU tests' shapes (40 000
+points, 28 x 60 features) stays within 112 u_fp32 max|ref| for every output of ``polar_sample``."""
+
+
+def polar_sample_tap_counts(case: PolarSampleCase) -> torch.Tensor:
+    """(B, N, Hf, Wf) float64: how many bilinear taps (of visible points, inside the feature map) reach
+    each feature pixel, the number of terms the backward sums into that element of ``grad_features``."""
+    batch, cameras, feat_h, feat_w, _ = case.features.shape
+    height, width = case.image_size
+    u, v, depth = project_points(case.lidar2img.double().cpu(), case.cells.double().cpu(), case.heights.double().cpu())
+    visible = visibility_mask(u, v, depth, case.image_size)  # (B, N, P)
+    fx, fy = u * feat_w / width - 0.5, v * feat_h / height - 0.5
+    x0, y0 = torch.floor(fx).long(), torch.floor(fy).long()
+    camera = torch.arange(batch * cameras).view(batch, cameras, 1).expand_as(x0)
+    counts = torch.zeros(batch * cameras * feat_h * feat_w, dtype=torch.float64)
+    for dy in (0, 1):
+        for dx in (0, 1):
+            x, y = x0 + dx, y0 + dy
+            reach = visible & (x >= 0) & (x < feat_w) & (y >= 0) & (y < feat_h)
+            pixel = (camera * feat_h + y) * feat_w + x
+            counts += torch.bincount(pixel[reach], minlength=counts.numel()).double()
+    return counts.view(batch, cameras, feat_h, feat_w)
+
+
+def polar_sample_tolerances(
+    case: PolarSampleCase, grad_out: torch.Tensor, expected: dict[str, torch.Tensor], roundings: int = 1
+) -> dict[str, Tolerance]:
+    """The elementwise bound of every output of :func:`polar_sample_outputs` (``expected``: the float64
+    reference's) for a kernel that computes in float32 and rounds each output once into its dtype.
+
+    Terms per element: ``out``, 4 taps of N cameras; ``grad_features``, its tap count
+    (:func:`polar_sample_tap_counts`), each term ``w * tap weight * g`` added atomically in any order;
+    ``grad_camera_weights``, 4 taps of C channels. Three roundings form a term. Magnitudes: the reference
+    on |features| and |grad_out| (camera and tap weights are non-negative). ``grad_heights`` (through the
+    perspective division) has no such magnitude: the floor alone. Floor: :data:`GEOMETRY_AMPLIFICATION`.
+    """
+    cameras, channels = case.features.shape[1], case.features.shape[4]
+    absolute = replace(case, features=case.features.abs())
+    magnitude = polar_sample_outputs(polar_sample_reference, absolute, grad_out.abs(), torch.float64)
+    accumulated = {
+        "out": (4 * cameras + 3, magnitude["out"]),
+        "grad_features": (polar_sample_tap_counts(case).unsqueeze(-1) + 3, magnitude["grad_features"]),
+        "grad_camera_weights": (4 * channels + 3, magnitude.get("grad_camera_weights")),
+    }
+    dtype_of = {"grad_heights": case.heights.dtype}
+    if case.camera_weights is not None:
+        dtype_of["grad_camera_weights"] = case.camera_weights.dtype
+    return {
+        key: rounding_tolerance(
+            dtype_of.get(key, case.features.dtype),
+            terms=accumulated.get(key, (0, 0.0))[0],
+            magnitude=accumulated.get(key, (0, 0.0))[1],
+            amplification=GEOMETRY_AMPLIFICATION,
+            scale=float(value.abs().max()),
+            roundings=roundings,
+        )
+        for key, value in expected.items()
+    }
+
+
+def polar_to_cartesian_tolerances(
+    indices: torch.Tensor, polar: torch.Tensor, grad_out: torch.Tensor, expected: dict[str, torch.Tensor]
+) -> dict[str, Tolerance]:
+    """The elementwise bound of ``out`` and ``grad_polar`` of :func:`polar_to_cartesian_outputs`
+    (``expected``: the float64 reference's) for a kernel computing in float32, one rounding per output.
+
+    ``out`` sums 4 taps, ``grad_polar`` each polar cell's tap count over the Cartesian grid; three
+    roundings form a term. The tap weights are exact (``a - floor(a)`` is exact in float32), so no
+    floor beyond the terms' own magnitudes (the reference on |polar| and |grad_out|).
+    """
+    num_angular, num_radial = polar.shape[2:]
+    a0, a1, r0, r1, _, _ = bilinear_taps(indices.double().cpu(), num_angular, num_radial)
+    taps = torch.cat([(a * num_radial + r).flatten() for a in (a0, a1) for r in (r0, r1)])
+    counts = torch.bincount(taps, minlength=num_angular * num_radial).double().view(num_angular, num_radial)
+    magnitude = polar_to_cartesian_outputs(
+        polar_to_cartesian_reference, polar.abs(), indices, grad_out.abs(), torch.float64
+    )
+    terms = {"out": 4 + 3, "grad_polar": counts + 3}
+    return {key: rounding_tolerance(polar.dtype, terms=terms[key], magnitude=magnitude[key]) for key in expected}
+
+
+def ring_conv2d_tolerances(
+    inputs: dict[str, torch.Tensor | None],
+    stride: int,
+    circular: bool,
+    grad_out: torch.Tensor | None = None,
+    *,
+    roundings: int = 1,
+    input_roundoff: float = 0.0,
+) -> dict[str, Tolerance]:
+    """The elementwise bound of a ring convolution's output and, with ``grad_out``, of the gradient of
+    each given input, against the float64 reference of the same rounded inputs.
+
+    Args:
+        inputs: {"x", "weight", "bias", "residual"}, the last two possibly None, all of one dtype.
+        stride, circular: as in the convolution.
+        grad_out: (B, C_out, A_out, R_out) gradient of the output, for the gradient bounds.
+        roundings: how many times each output is rounded into the inputs' dtype.
+        input_roundoff: the unit roundoff the multiplier rounds its float32 inputs to (TF32's), 0 for none.
+
+    Terms: ``out`` C_in kh kw products plus bias and residual; ``grad_x`` C_out kh kw; ``grad_weight``
+    and ``grad_bias`` B A_out R_out; ``grad_residual`` one; three float32 roundings each, two more
+    input roundings per product where ``input_roundoff`` is set. Magnitudes: the reference (ReLU off,
+    which only removes terms) on the absolute values of every input and of ``grad_out``.
+    """
+    given = {name: value for name, value in inputs.items() if value is not None}
+    leaves = {name: value.detach().double().cpu().abs().requires_grad_() for name, value in given.items()}
+    out = ring_conv2d_reference(
+        leaves["x"], leaves["weight"], leaves.get("bias"), stride=stride, residual=leaves.get("residual"),
+        relu=False, circular=circular,
+    )  # fmt: skip
+    magnitude = {"out": out.detach()}
+    if grad_out is not None:
+        grads = torch.autograd.grad(out, list(leaves.values()), grad_out.detach().double().cpu().abs())
+        magnitude.update({f"grad_{name}": grad for name, grad in zip(leaves, grads, strict=True)})
+    out_channels, in_channels, kernel_h, kernel_w = given["weight"].shape
+    positions = out.shape[0] * out.shape[2] * out.shape[3]
+    extra = 2 * input_roundoff / UNIT_ROUNDOFF[torch.float32]
+    terms = {
+        "out": in_channels * kernel_h * kernel_w * (1 + extra) + len(given) + 1,
+        "grad_x": out_channels * kernel_h * kernel_w * (1 + extra) + 3,
+        "grad_weight": positions * (1 + extra) + 3,
+        "grad_bias": positions + 3,
+        "grad_residual": 3,
+    }
+    dtype = given["x"].dtype
+    return {
+        key: rounding_tolerance(dtype, terms=terms[key], magnitude=value, roundings=roundings)
+        for key, value in magnitude.items()
+    }
 
 
 def polar_sample_outputs(
