@@ -7,7 +7,9 @@ demo's cache lock is free, so a demo waiting on it writes the dataset itself.
 The commands run in processes of their own forked from this one (``polarbev.cli.main``, with
 the package already imported: no start-up of seconds per case), each in its own process group;
 one case starts ``python -m polarbev`` itself. Each waits for the first file its writer wrote
-before it sends a signal, so the writer is mid-write whatever the machine's speed.
+before it sends a signal, so the writer is mid-write whatever the machine's speed. In-process
+cases check what a failed or a finished write leaves in a folder that held files, and that a
+forked child does not keep its parent's file lock.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ import pytest
 
 from polarbev import cli
 from polarbev.data.synthetic.staging import STAGING_PREFIX
+from polarbev.data.synthetic.workers import WorkerTracebackError
 from polarbev.demo import WAITING_MESSAGE, DatasetSpec, ensure_dataset
 from polarbev.errors import DiskFullError
 from polarbev.filelock import file_lock
@@ -167,7 +170,9 @@ def test_ctrl_c_to_a_python_m_polarbev_process_group(tmp_path: Path) -> None:
     """The command as a user starts it (its own interpreter and imports), Ctrl-C from a terminal."""
     root = tmp_path / "synthetic"
     command = [sys.executable, "-m", "polarbev", "synthetic", str(root), *SYNTHETIC, "--workers", str(WORKERS)]
-    process = subprocess.Popen(command, process_group=0, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    process = subprocess.Popen(
+        command, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
     try:
         workers = wait_until_writing(process.pid, root)
         os.killpg(process.pid, signal.SIGINT)
@@ -265,9 +270,10 @@ def test_an_error_in_a_worker_leaves_the_folder_as_it_was(
     if code == errno.ENOSPC:
         assert isinstance(raised.value, DiskFullError)
         assert str(raised.value).endswith(f"; nothing was written to {root}")
-    worker_error = raised.value.__cause__ or raised.value
-    notes = getattr(worker_error, "__notes__", [])
-    assert any(re.match(r"raised in worker process \d+ while writing scene-0061 samples 0..0:\n", n) for n in notes)
+    worker_error = raised.value.__cause__ if code == errno.ENOSPC else raised.value
+    assert isinstance(worker_error.__cause__, WorkerTracebackError)
+    where = r"raised in worker process \d+ while writing scene-0061 samples 0..0:\nTraceback"
+    assert re.match(where, str(worker_error.__cause__)), worker_error.__cause__
     assert sorted(path.name for path in root.iterdir()) == ["notes.txt"]
 
 
@@ -285,12 +291,19 @@ def test_a_finished_write_replaces_its_files_keeps_others_and_removes_stale_part
     assert len(json.loads((root / "v1.0-mini" / "sample.json").read_text())) == 1
 
 
+def _sleep_once_started(started) -> None:
+    started.set()  # the fork's handlers in the child have run
+    time.sleep(60)
+
+
 def test_a_forked_child_does_not_keep_its_parents_lock(tmp_path: Path) -> None:
     """A worker forked while the demo holds its cache lock (and outliving it) must not keep the lock."""
-    lock = tmp_path / "dataset.lock"
+    lock, context = tmp_path / "dataset.lock", multiprocessing.get_context("fork")
+    started = context.Event()
     with file_lock(lock):
-        child = multiprocessing.get_context("fork").Process(target=time.sleep, args=(60,), daemon=True)
+        child = context.Process(target=_sleep_once_started, args=(started,), daemon=True)
         child.start()
+        assert started.wait(START_WITHIN_S)
     try:
         with file_lock(lock, wait=False):
             assert child.is_alive()

@@ -130,6 +130,11 @@ def _serve(function: Callable[[Any], Any], connection: Connection, parent: int) 
             connection.send((False, (WorkerError(message), reply[1][1] if not reply[0] else "")))
 
 
+class WorkerTracebackError(Exception):
+    """The cause of an error re-raised from a worker process: which worker, which job, and the
+    traceback there (shown by ``polarbev --debug``)."""
+
+
 @dataclass
 class _Worker:
     process: BaseProcess
@@ -196,8 +201,8 @@ class WorkerPool:
 
         Raises:
             WorkerError: a worker died (its pid, how: the signal or exit status, and the job).
-            Exception: the error ``function`` raised in a worker, with a note naming the worker,
-                the job and the worker's traceback.
+            Exception: the error ``function`` raised in a worker; its cause, a
+                :class:`WorkerTracebackError`, names the worker and the job and holds the worker's traceback.
         """
         pending = deque(jobs)
         for worker in self.workers:
@@ -230,10 +235,8 @@ class WorkerPool:
         if ok:
             return payload
         error, trace = payload
-        error.add_note(
-            f"raised in worker process {worker.process.pid} while writing {self.describe(worker.job)}:\n{trace}"
-        )
-        raise error
+        where = f"raised in worker process {worker.process.pid} while writing {self.describe(worker.job)}"
+        raise error from WorkerTracebackError(f"{where}:\n{trace}")
 
     def _death(self, worker: _Worker) -> WorkerError:
         """The error of a worker that died holding ``worker.job``."""
