@@ -59,20 +59,25 @@ def channel_block(channels: int) -> int:
 @triton.autotune(configs=tuning_configs(_FWD_CONFIGS), key=["C", "num_cells"])
 @triton.jit
 def _depth_splat_fwd_kernel(
-    depth_ptr, features_ptr, order_ptr, starts_ptr, out_ptr, C, DHW, HW, num_cells,
+    depth_ptr, features_ptr, order_ptr, starts_ptr, out_ptr, C, DHW, HW, num_cells, points,
     BLOCK_C: tl.constexpr, BLOCK_P: tl.constexpr,
 ):  # fmt: skip
-    """out[g, c] = sum over the points p of cell g of depth[p] * features[row(p), c]; grid (B*A*R, cdiv(C, BLOCK_C))."""
+    """out[g, c] = sum over the points p of cell g of depth[p] * features[row(p), c]; grid (B*A*R, cdiv(C, BLOCK_C)).
+
+    Memory-safe for any interval index (its values are checked only under ``POLARBEV_DEBUG``): the
+    interval is clipped to [0, points) and a point index outside [0, points) is skipped.
+    """
     cell = tl.program_id(0)
     offs_c = tl.program_id(1) * BLOCK_C + tl.arange(0, BLOCK_C)
     cmask = offs_c < C
-    start = tl.load(starts_ptr + cell)
-    end = tl.load(starts_ptr + cell + 1)
+    start = tl.minimum(tl.maximum(tl.load(starts_ptr + cell), 0), points)
+    end = tl.minimum(tl.maximum(tl.load(starts_ptr + cell + 1), start), points)
     acc = tl.zeros((BLOCK_P, BLOCK_C), dtype=tl.float32)
     for first in range(start, end, BLOCK_P):
         offs_p = first + tl.arange(0, BLOCK_P)
         pmask = offs_p < end
         point = tl.load(order_ptr + offs_p, mask=pmask, other=0)
+        pmask = pmask & (point >= 0) & (point < points)
         weight = tl.load(depth_ptr + point, mask=pmask, other=0.0).to(tl.float32)
         row = ((point // DHW) * HW + point % HW).to(tl.int64)
         mask = pmask[:, None] & cmask[None, :]
@@ -165,7 +170,7 @@ def depth_splat_forward(
         cells, block_c = batch * num_angular * num_radial, channel_block(channels)
         _depth_splat_fwd_kernel[(cells, triton.cdiv(channels, block_c))](
             depth.contiguous(), features.contiguous(), order.contiguous(), cell_starts.contiguous(), out, channels,
-            bins * height * width, height * width, cells, BLOCK_C=block_c,
+            bins * height * width, height * width, cells, depth.numel(), BLOCK_C=block_c,
         )  # fmt: skip
     return out.permute(0, 3, 1, 2)
 

@@ -31,12 +31,17 @@ _CONFIGS = [
 
 @triton.jit
 def _polar_taps(idx_ptr, offs_s, smask, A, R, r_top):
-    """Flat polar indices a * R + r and weights of the four taps of the output cells ``offs_s``.
+    """Flat polar indices a * R + r and weights of the four taps of the output cells ``offs_s``, and
+    whether both indices of each cell are finite (where not, the taps are (0, 0) with weight 0: a NaN
+    or inf index must not become an index outside the map).
 
     ``r_top`` = max(R - 2, 0) is the largest lower radial tap (a float, so no specialisation bites).
     """
     angular = tl.load(idx_ptr + 2 * offs_s, mask=smask, other=0.0)
-    radial = tl.minimum(tl.maximum(tl.load(idx_ptr + 2 * offs_s + 1, mask=smask, other=0.0), 0.0), R - 1.0)
+    radial = tl.load(idx_ptr + 2 * offs_s + 1, mask=smask, other=0.0)
+    finite = ((angular - angular) == 0) & ((radial - radial) == 0)  # false for NaN and for +-inf
+    angular = tl.where(finite, angular, 0.0)
+    radial = tl.minimum(tl.maximum(tl.where(finite, radial, 0.0), 0.0), R - 1.0)
     a_floor = tl.floor(angular)
     r_floor = tl.minimum(tl.floor(radial), r_top)
     wa = angular - a_floor
@@ -48,7 +53,7 @@ def _polar_taps(idx_ptr, offs_s, smask, A, R, r_top):
     r1 = tl.minimum(r0 + 1, R - 1)
     return (
         a0 * R + r0, a0 * R + r1, a1 * R + r0, a1 * R + r1,
-        (1 - wa) * (1 - wr), (1 - wa) * wr, wa * (1 - wr), wa * wr,
+        tl.where(finite, (1 - wa) * (1 - wr), 0.0), (1 - wa) * wr, wa * (1 - wr), wa * wr, finite,
     )  # fmt: skip
 
 
@@ -67,13 +72,14 @@ def _polar_to_cartesian_fwd_kernel(
     """out[m, s] = sum of the four taps of polar[m] at cell s; grid (cdiv(S, BLOCK_S), cdiv(M, BLOCK_M))."""
     offs_s = tl.program_id(0) * BLOCK_S + tl.arange(0, BLOCK_S)
     offs_m = tl.program_id(1) * BLOCK_M + tl.arange(0, BLOCK_M)
-    k00, k01, k10, k11, w00, w01, w10, w11 = _polar_taps(idx_ptr, offs_s, offs_s < S, A, R, r_top)
+    k00, k01, k10, k11, w00, w01, w10, w11, finite = _polar_taps(idx_ptr, offs_s, offs_s < S, A, R, r_top)
     out_offs, mask = _tile(offs_m, offs_s, M, S)
+    mask_taps = mask & finite[None, :]  # a cell of a non-finite index reads nothing and is 0
     maps = polar_ptr + offs_m.to(tl.int64)[:, None] * AR
-    acc = w00[None, :] * tl.load(maps + k00[None, :], mask=mask, other=0.0).to(tl.float32)
-    acc += w01[None, :] * tl.load(maps + k01[None, :], mask=mask, other=0.0).to(tl.float32)
-    acc += w10[None, :] * tl.load(maps + k10[None, :], mask=mask, other=0.0).to(tl.float32)
-    acc += w11[None, :] * tl.load(maps + k11[None, :], mask=mask, other=0.0).to(tl.float32)
+    acc = w00[None, :] * tl.load(maps + k00[None, :], mask=mask_taps, other=0.0).to(tl.float32)
+    acc += w01[None, :] * tl.load(maps + k01[None, :], mask=mask_taps, other=0.0).to(tl.float32)
+    acc += w10[None, :] * tl.load(maps + k10[None, :], mask=mask_taps, other=0.0).to(tl.float32)
+    acc += w11[None, :] * tl.load(maps + k11[None, :], mask=mask_taps, other=0.0).to(tl.float32)
     tl.store(out_ptr + out_offs, acc.to(out_ptr.dtype.element_ty), mask=mask)
 
 
@@ -85,8 +91,9 @@ def _polar_to_cartesian_bwd_kernel(
     """grad_polar[m, tap(s)] += weight(s) * grad[m, s] with float32 atomics; grid as the forward."""
     offs_s = tl.program_id(0) * BLOCK_S + tl.arange(0, BLOCK_S)
     offs_m = tl.program_id(1) * BLOCK_M + tl.arange(0, BLOCK_M)
-    k00, k01, k10, k11, w00, w01, w10, w11 = _polar_taps(idx_ptr, offs_s, offs_s < S, A, R, r_top)
+    k00, k01, k10, k11, w00, w01, w10, w11, finite = _polar_taps(idx_ptr, offs_s, offs_s < S, A, R, r_top)
     grad_offs, mask = _tile(offs_m, offs_s, M, S)
+    mask = mask & finite[None, :]  # a cell of a non-finite index passes no gradient
     g = tl.load(grad_ptr + grad_offs, mask=mask, other=0.0).to(tl.float32)
     maps = grad_polar_ptr + offs_m.to(tl.int64)[:, None] * AR
     tl.atomic_add(maps + k00[None, :], w00[None, :] * g, mask=mask, sem="relaxed")
@@ -100,7 +107,7 @@ def _polar_to_cartesian_bwd_taps_kernel(idx_ptr, keys_ptr, weights_ptr, S, A, R,
     """keys[s, t], weights[s, t]: the four taps of every output cell, for the deterministic backward."""
     offs_s = tl.program_id(0) * BLOCK_S + tl.arange(0, BLOCK_S)
     smask = offs_s < S
-    k00, k01, k10, k11, w00, w01, w10, w11 = _polar_taps(idx_ptr, offs_s, smask, A, R, r_top)
+    k00, k01, k10, k11, w00, w01, w10, w11, _ = _polar_taps(idx_ptr, offs_s, smask, A, R, r_top)
     tl.store(keys_ptr + 4 * offs_s, k00, mask=smask)
     tl.store(keys_ptr + 4 * offs_s + 1, k01, mask=smask)
     tl.store(keys_ptr + 4 * offs_s + 2, k10, mask=smask)

@@ -1,7 +1,8 @@
 """Argument checks shared by every implementation of the fused ops (reference, kernels, fake).
 
-Each op's ``check_*_inputs`` (beside its reference) calls these; a failure is a ``ValueError``
-that names the op, the argument, the expected shape and the one received, e.g.
+Each op's ``check_*_inputs`` (beside its reference) calls these; a failure is a
+:class:`polarbev.errors.InputValueError` (a ``ValueError``, for a wrong dtype or device too: the
+ops' documented contract) that names the op, the argument, the expected shape and the one received, e.g.
 ``polar_sample: heights must be (B, P) = (2, 4000), got (1, 4000)``.
 """
 
@@ -10,6 +11,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import torch
+
+from polarbev.errors import InputValueError
 
 Dimension = tuple[str, int | None]
 """One axis of an expected shape: its letter and its required size (None: any size, which the check learns)."""
@@ -22,9 +25,9 @@ def _describe(tensor: object) -> str:
 def expect_floating(op: str, name: str, tensor: object) -> torch.Tensor:
     """``tensor`` itself if it is a floating-point tensor; else a ``ValueError`` naming ``op`` and ``name``."""
     if not isinstance(tensor, torch.Tensor):
-        raise ValueError(f"{op}: {name} must be a tensor, got {type(tensor).__name__}")
+        raise InputValueError(f"{op}: {name} must be a tensor, got {type(tensor).__name__}")
     if not tensor.is_floating_point():
-        raise ValueError(f"{op}: {name} must be floating point, got {tensor.dtype}")
+        raise InputValueError(f"{op}: {name} must be floating point, got {tensor.dtype}")
     return tensor
 
 
@@ -46,9 +49,9 @@ def expect_index_shape(
     """Check that ``tensor`` is a tensor of the integer ``dtype`` and of shape ``dims`` (as in :func:`expect_shape`);
     returns its shape."""
     if not isinstance(tensor, torch.Tensor):
-        raise ValueError(f"{op}: {name} must be a tensor, got {type(tensor).__name__}")
+        raise InputValueError(f"{op}: {name} must be a tensor, got {type(tensor).__name__}")
     if tensor.dtype != dtype:
-        raise ValueError(f"{op}: {name} must be {str(dtype).removeprefix('torch.')}, got {tensor.dtype}")
+        raise InputValueError(f"{op}: {name} must be {str(dtype).removeprefix('torch.')}, got {tensor.dtype}")
     return _expect_sizes(op, name, tensor, dims)
 
 
@@ -62,7 +65,7 @@ def _expect_sizes(op: str, name: str, tensor: torch.Tensor, dims: Sequence[Dimen
         letters = ", ".join(letter for letter, _ in dims)
         known = ", ".join("?" if size is None else str(size) for _, size in dims)
         expected = f"({letters})" if all(size is None for _, size in dims) else f"({letters}) = ({known})"
-        raise ValueError(f"{op}: {name} must be {expected}, got {_describe(tensor)}")
+        raise InputValueError(f"{op}: {name} must be {expected}, got {_describe(tensor)}")
     return sizes
 
 
@@ -71,7 +74,7 @@ def expect_same_device(op: str, reference: tuple[str, torch.Tensor], *others: tu
     reference_name, reference_tensor = reference
     for name, tensor in others:
         if tensor is not None and tensor.device != reference_tensor.device:
-            raise ValueError(
+            raise InputValueError(
                 f"{op}: {name} must be on {reference_name}'s device {reference_tensor.device}, got {tensor.device}"
             )
 
@@ -82,7 +85,7 @@ def expect_size_pair(op: str, name: str, value: object, letters: str = "H, W") -
     try:
         first, second = (int(size) for size in value)  # type: ignore[union-attr]
     except (TypeError, ValueError):
-        raise ValueError(f"{op}: {name} must be ({letters}), two positive integers, got {value!r}") from None
+        raise InputValueError(f"{op}: {name} must be ({letters}), two positive integers, got {value!r}") from None
     if first <= 0 or second <= 0:
-        raise ValueError(f"{op}: {name} must be ({letters}), two positive integers, got {value!r}")
+        raise InputValueError(f"{op}: {name} must be ({letters}), two positive integers, got {value!r}")
     return first, second

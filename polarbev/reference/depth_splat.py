@@ -15,6 +15,7 @@ from typing import NamedTuple
 import torch
 
 from polarbev import runtime
+from polarbev.errors import InputValueError
 from polarbev.reference.checks import expect_index_shape, expect_same_device, expect_shape, expect_size_pair
 
 MAX_POINTS = 2**31 - 1
@@ -46,7 +47,7 @@ def unpack_intervals(op: str, intervals: object) -> tuple[torch.Tensor, torch.Te
         order, cell_starts = intervals
         if isinstance(order, torch.Tensor) and isinstance(cell_starts, torch.Tensor):
             return order, cell_starts
-    raise ValueError(
+    raise InputValueError(
         f"{op}: intervals must be SplatIntervals(order, cell_starts) from splat_intervals, "
         f"got {type(intervals).__name__}"
     )
@@ -80,13 +81,13 @@ def check_depth_splat_inputs(
     dims = [("B", batch), ("N", cameras), ("Hf", height), ("Wf", width), ("C", None)]
     expect_shape(op, "features", features, dims)
     if features.dtype != depth.dtype:
-        raise ValueError(f"{op}: features must have depth's dtype {depth.dtype}, got {features.dtype}")
+        raise InputValueError(f"{op}: features must have depth's dtype {depth.dtype}, got {features.dtype}")
     dims = [("B", batch), ("N", cameras), ("D", bins), ("Hf", height), ("Wf", width)]
     expect_index_shape(op, "point_cells", point_cells, dims)
     num_angular, num_radial = expect_size_pair(op, "grid_shape", grid_shape, letters="A, R")
     points = batch * cameras * bins * height * width
     if points > MAX_POINTS:
-        raise ValueError(f"{op}: point_cells must hold at most 2**31 - 1 points (int32 indices), got {points}")
+        raise InputValueError(f"{op}: point_cells must hold at most 2**31 - 1 points (int32 indices), got {points}")
     order, cell_starts = unpack_intervals(op, intervals)
     expect_index_shape(op, "intervals.order", order, [("B*N*D*Hf*Wf", points)])
     cells = batch * num_angular * num_radial
@@ -109,13 +110,13 @@ def _check_values(point_cells: torch.Tensor, order: torch.Tensor, cell_starts: t
     if point_cells.numel() > 0:
         low, high = int(point_cells.min()), int(point_cells.max())
         if low < -1 or high >= num_cells:
-            raise ValueError(
+            raise InputValueError(
                 f"{op}: point_cells must be -1 (dropped) or a cell index in [0, A*R) = [0, {num_cells}), "
                 f"got values in [{low}, {high}]"
             )
     expected = splat_intervals(point_cells, num_cells)
     if not (torch.equal(order, expected.order) and torch.equal(cell_starts, expected.cell_starts)):
-        raise ValueError(
+        raise InputValueError(
             f"{op}: intervals must be splat_intervals(point_cells, A*R = {num_cells}) of these point_cells, "
             "got another index (recompute it when the cells change)"
         )
@@ -143,7 +144,7 @@ def splat_intervals(point_cells: torch.Tensor, num_cells: int) -> SplatIntervals
     dims = [("B", None), ("N", None), ("D", None), ("Hf", None), ("Wf", None)]
     batch = expect_index_shape(op, "point_cells", point_cells, dims)[0]
     if isinstance(num_cells, bool) or not isinstance(num_cells, int) or num_cells <= 0:
-        raise ValueError(f"{op}: num_cells must be a positive integer (A * R), got {num_cells!r}")
+        raise InputValueError(f"{op}: num_cells must be a positive integer (A * R), got {num_cells!r}")
     cells = point_cells.flatten(1).long()  # (B, N*D*Hf*Wf)
     sentinel = batch * num_cells
     offsets = torch.arange(batch, device=cells.device).unsqueeze(1) * num_cells

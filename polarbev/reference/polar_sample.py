@@ -88,6 +88,12 @@ def polar_sample(
     v / s_y - 0.5)`` with ``s_x = W / Wf`` and ``s_y = H / Hf`` (the feature stride), zeros
     outside the feature map.
 
+    Non-finite values: a projection that is not finite (NaN or inf in ``lidar2img``, ``cells`` or
+    ``heights``) is outside the image, so that camera adds nothing to that cell (zeros where no
+    camera sees it), on every path, and no tap outside the feature map is read; the camera weight of
+    a camera that does not see a cell is not read either (a NaN there adds nothing). NaN in
+    ``features`` or in a seeing camera's weight reaches the output.
+
     Args:
         features: (B, N, Hf, Wf, C) channels-last image features.
         lidar2img: (B, N, 4, 4) projection of BEV-frame points into input pixels.
@@ -104,6 +110,7 @@ def polar_sample(
     """
     height, width = check_polar_sample_inputs((features, lidar2img, cells, heights, camera_weights), image_size)
     batch, cameras, feat_h, feat_w, channels = features.shape
+    points = cells.shape[0]
     compute_dtype = torch.promote_types(features.dtype, torch.float32)
     u, v, depth = project_points(lidar2img.to(compute_dtype), cells, heights.to(compute_dtype))
     mask = visibility_mask(u, v, depth, (height, width))
@@ -115,9 +122,9 @@ def polar_sample(
     )
     maps = features.to(compute_dtype).permute(0, 1, 4, 2, 3).reshape(batch * cameras, channels, feat_h, feat_w)
     sampled = F.grid_sample(
-        maps, grid.reshape(batch * cameras, 1, -1, 2), mode="bilinear", padding_mode="zeros", align_corners=False
-    ).reshape(batch, cameras, channels, -1)
+        maps, grid.reshape(batch * cameras, 1, points, 2), mode="bilinear", padding_mode="zeros", align_corners=False
+    ).reshape(batch, cameras, channels, points)  # sizes, not -1: an empty batch has no size to infer
     weight = mask.to(compute_dtype)
-    if camera_weights is not None:
-        weight = weight * camera_weights.to(compute_dtype).permute(0, 2, 1)
+    if camera_weights is not None:  # where, not a product: a camera that does not see a cell adds nothing
+        weight = torch.where(mask, camera_weights.to(compute_dtype).permute(0, 2, 1), 0.0)
     return torch.einsum("bncp,bnp->bpc", sampled, weight).to(features.dtype)

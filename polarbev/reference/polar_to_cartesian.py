@@ -20,7 +20,7 @@ def check_polar_to_cartesian_inputs(polar: torch.Tensor, sample_indices: torch.T
 
 def bilinear_taps(
     sample_indices: torch.Tensor, num_angular: int, num_radial: int
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Integer taps and weights of the wrapped-angular, clamped-radial bilinear interpolation.
 
     Args:
@@ -30,10 +30,14 @@ def bilinear_taps(
         a0, a1: (...) angular taps in [0, D_ang), a1 = a0 + 1 modulo D_ang.
         r0, r1: (...) radial taps in [0, D_rad).
         wa, wr: (...) weights of a1 and r1 (a0 and r0 get 1 - w).
+        finite: (...) bool, whether both indices are finite; where not, the taps are (0, 0) and the
+            caller must give the cell zero (:func:`polar_to_cartesian` does).
 
     The radial index is clamped to [0, D_rad - 1] (border replication): the ego cell and the
     rim of the grid read the nearest ring instead of fading towards zero.
     """
+    finite = torch.isfinite(sample_indices).all(-1)
+    sample_indices = torch.where(finite.unsqueeze(-1), sample_indices, 0.0)  # every tap in range
     angular = sample_indices[..., 0]
     radial = sample_indices[..., 1].clamp(0, num_radial - 1)
     a_floor = torch.floor(angular)
@@ -44,7 +48,7 @@ def bilinear_taps(
     a1 = torch.remainder(a0 + 1, num_angular)
     r0 = r_floor.long()
     r1 = (r0 + 1).clamp(max=num_radial - 1)
-    return a0, a1, r0, r1, wa, wr
+    return a0, a1, r0, r1, wa, wr, finite
 
 
 def polar_to_cartesian(polar: torch.Tensor, sample_indices: torch.Tensor) -> torch.Tensor:
@@ -56,7 +60,8 @@ def polar_to_cartesian(polar: torch.Tensor, sample_indices: torch.Tensor) -> tor
             see :func:`polarbev.geometry.cartesian_to_polar_indices`.
 
     Returns:
-        (B, C, X, Y) Cartesian map in the dtype of ``polar``.
+        (B, C, X, Y) Cartesian map in the dtype of ``polar``; zero at a cell whose index is not finite
+        (NaN or inf: no tap is read for it, on every path, and it passes no gradient back).
 
     Raises:
         ValueError: an argument of the wrong shape, dtype or device (:func:`check_polar_to_cartesian_inputs`).
@@ -65,7 +70,7 @@ def polar_to_cartesian(polar: torch.Tensor, sample_indices: torch.Tensor) -> tor
     batch, channels, num_angular, num_radial = polar.shape
     out_x, out_y = sample_indices.shape[:2]
     compute_dtype = torch.promote_types(polar.dtype, torch.float32)
-    a0, a1, r0, r1, wa, wr = bilinear_taps(sample_indices.to(compute_dtype), num_angular, num_radial)
+    a0, a1, r0, r1, wa, wr, finite = bilinear_taps(sample_indices.to(compute_dtype), num_angular, num_radial)
     flat = polar.to(compute_dtype).reshape(batch, channels, num_angular * num_radial)
 
     def tap(a: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
@@ -73,4 +78,4 @@ def polar_to_cartesian(polar: torch.Tensor, sample_indices: torch.Tensor) -> tor
 
     near = (1 - wr) * tap(a0, r0) + wr * tap(a0, r1)
     far = (1 - wr) * tap(a1, r0) + wr * tap(a1, r1)
-    return ((1 - wa) * near + wa * far).to(polar.dtype)
+    return torch.where(finite, (1 - wa) * near + wa * far, 0.0).to(polar.dtype)

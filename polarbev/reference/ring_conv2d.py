@@ -7,6 +7,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from polarbev.errors import InputValueError
 from polarbev.reference.checks import expect_same_device, expect_shape
 
 
@@ -29,14 +30,14 @@ def check_ring_conv2d_inputs(
         op, "weight", weight, [("C_out", None), ("C_in", in_channels), ("kh", None), ("kw", None)]
     )
     if kernel_h % 2 == 0 or kernel_w % 2 == 0:
-        raise ValueError(f"{op}: weight must have odd kernel sizes, got {kernel_h}x{kernel_w}")
+        raise InputValueError(f"{op}: weight must have odd kernel sizes, got {kernel_h}x{kernel_w}")
     if circular and kernel_h // 2 > num_angular:
-        raise ValueError(
+        raise InputValueError(
             f"{op}: a {kernel_h}x{kernel_w} ring convolution wraps {kernel_h // 2} rows and needs an angular axis "
             f"(x's dim -2) of at least {kernel_h // 2}, got {num_angular}"
         )
     if not isinstance(stride, int) or stride < 1:
-        raise ValueError(f"{op}: stride must be a positive integer, got {stride!r}")
+        raise InputValueError(f"{op}: stride must be a positive integer, got {stride!r}")
     if bias is not None:
         expect_shape(op, "bias", bias, [("C_out", out_channels)])
     if residual is not None:
@@ -46,7 +47,7 @@ def check_ring_conv2d_inputs(
     expect_same_device(op, ("x", x), ("weight", weight), ("bias", bias), ("residual", residual))
     for name, tensor in (("weight", weight), ("bias", bias), ("residual", residual)):
         if tensor is not None and tensor.dtype != x.dtype:
-            raise ValueError(f"{op}: {name} must have x's dtype {x.dtype}, got {tensor.dtype}")
+            raise InputValueError(f"{op}: {name} must have x's dtype {x.dtype}, got {tensor.dtype}")
 
 
 def circular_pad_angular(x: torch.Tensor, pad: int) -> torch.Tensor:
@@ -59,7 +60,7 @@ def circular_pad_angular(x: torch.Tensor, pad: int) -> torch.Tensor:
         return x
     size = x.shape[-2]
     if pad > size:
-        raise ValueError(f"circular padding of {pad} rows needs an angular axis of at least {pad}, got {size}")
+        raise InputValueError(f"circular padding of {pad} rows needs an angular axis of at least {pad}, got {size}")
     return torch.cat([x[..., size - pad :, :], x, x[..., :pad, :]], dim=-2)
 
 
