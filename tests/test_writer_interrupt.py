@@ -216,7 +216,7 @@ def test_a_demo_waiting_on_a_writer_whose_worker_died_writes_the_dataset(tmp_pat
     dataroot = cache / "synthetic-demo" / DEMO_SPEC.key
     writer = start_command(demo_command(cache), tmp_path / "log")
     workers = wait_until_writing(writer.pid, dataroot)
-    waiting = threading.Thread(target=ensure_dataset, args=(cache, DEMO_SPEC, WORKERS, False))
+    waiting = threading.Thread(target=ensure_dataset, args=(cache, DEMO_SPEC, 1, False))
     waiting.start()
     printed, deadline = "", time.monotonic() + START_WITHIN_S
     while WAITING_MESSAGE.format(pid=writer.pid) not in printed and time.monotonic() < deadline:
@@ -244,7 +244,7 @@ TINY = {"num_scenes": 1, "samples_per_scene": 1, "image_size": (64, 36), "progre
     [
         pytest.param(
             errno.ENOSPC,
-            r"disk full: writing .*\.jpg failed \(No space left on device; .* free on its file system\); ",
+            r"disk full: writing .*/maps/\w+\.png failed \(No space left on device; .* free on its file system\); ",
             id="disk-full",
         ),
         pytest.param(errno.EACCES, "Permission denied", id="permission-denied"),
@@ -255,10 +255,8 @@ def test_an_error_in_a_worker_leaves_the_folder_as_it_was(
 ) -> None:
     from polarbev.data.synthetic import writer
 
-    def failing_write(path: Path, image, parameters=()) -> None:
-        if path.suffix == ".jpg":
-            raise OSError(code, os.strerror(code), str(path))
-        path.write_bytes(b"")
+    def failing_write(path: Path, image, parameters=()) -> None:  # the scene's map, its worker's first file
+        raise OSError(code, os.strerror(code), str(path))
 
     root = tmp_path / "data"
     root.mkdir()
