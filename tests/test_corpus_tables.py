@@ -23,7 +23,7 @@ import pytest
 
 from polarbev.cli import main
 from polarbev.config import ImageConfig
-from polarbev.data import NuScenesBEV
+from polarbev.data import NuScenesBEV, tables
 from polarbev.data.nuscenes_names import TABLE_NAMES
 from polarbev.data.synthetic import write_synthetic_dataset
 from polarbev.data.tables import (
@@ -40,6 +40,7 @@ from polarbev.data.tables import (
     VECTOR,
     VISIBILITY,
     FieldKind,
+    load_devkit,
 )
 from polarbev.errors import DatasetError, MissingInputError, PolarBEVError
 
@@ -176,6 +177,38 @@ def test_the_corpus_covers_the_schema(source: Path) -> None:
     assert kinds <= WRONG_VALUES.keys()
     assert not any(kind.accepts(value) for kind, value in WRONG_VALUES.items())
     assert set(RECORD_FIELDS) == set(TABLE_NAMES)
+
+
+class ReadFields(dict):
+    """A record that notes, in ``reads``, the fields read from it."""
+
+    reads: set[str]
+
+    def __getitem__(self, key: str) -> Any:
+        self.reads.add(key)
+        return super().__getitem__(key)
+
+
+DEVKIT_DERIVED = {"sample": {"data", "anns"}, "sample_annotation": {"category_name"}}
+"""Fields the devkit adds to records while indexing (from the fields of other tables)."""
+
+
+def test_the_schema_lists_every_field_the_package_reads(source: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The corpus breaks the fields of the schema: the package must read no other (the checks themselves,
+    which read exactly the schema, are switched off here)."""
+    nusc = load_devkit(source, VERSION)
+    reads: dict[str, set[str]] = {table: set() for table in TABLE_NAMES}
+    for table in TABLE_NAMES:
+        records = [ReadFields(record) for record in getattr(nusc, table)]
+        for record in records:
+            record.reads = reads[table]
+        setattr(nusc, table, records)
+    monkeypatch.setattr(tables, "record_fault", lambda record, fields: None)
+    NuScenesBEV(source, VERSION, SPLIT, image=INPUT, nusc=nusc)[0]
+    for table, fields in reads.items():
+        schema = RECORD_FIELDS[table].keys() | CAMERA_FIELDS.get(table, {}).keys() | DEVKIT_DERIVED.get(table, set())
+        assert fields <= schema, f"{table}: the package reads {sorted(fields - schema)}, which the schema lacks"
+    assert reads["sample_annotation"] >= {"translation", "size", "rotation", "visibility_token"}
 
 
 def test_every_broken_table_is_named(source: Path, tmp_path: Path) -> None:

@@ -148,7 +148,7 @@ def devkit_table_path(nusc: NuScenes, table: str) -> Path:
 
 def record_label(record: Any, index: int | None = None) -> str:
     """How a message names a record: its token, or ``#index`` when it has no string token."""
-    token = record.get("token") if type(record) is dict else None
+    token = record.get("token") if isinstance(record, dict) else None
     if type(token) is str:
         return token
     return f"#{index}" if index is not None else "without a token"
@@ -156,7 +156,7 @@ def record_label(record: Any, index: int | None = None) -> str:
 
 def record_fault(record: Any, fields: Mapping[str, FieldKind]) -> str | None:
     """What is wrong with ``record`` against ``fields`` (the first fault, in words), None if nothing."""
-    if type(record) is not dict:
+    if not isinstance(record, dict):
         return f"expected a record (a JSON object), found {found(record)}"
     for name, kind in fields.items():
         if name not in record:

@@ -4,18 +4,20 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from polarbev.errors import MissingInputError, OptionError
+
 
 def version_folders(dataroot: str | Path) -> list[str]:
     """Names of the folders of ``dataroot`` that look like nuScenes version folders (they hold
     ``sample.json``), sorted.
 
     Raises:
-        FileNotFoundError: ``dataroot`` does not exist.
+        MissingInputError: ``dataroot`` does not exist.
         NotADirectoryError: ``dataroot`` is not a folder.
     """
     root = Path(dataroot)
     if not root.exists():
-        raise FileNotFoundError(f"nuScenes dataroot {root} does not exist")
+        raise MissingInputError(f"nuScenes dataroot {root} does not exist")
     if not root.is_dir():
         raise NotADirectoryError(f"nuScenes dataroot {root} is not a folder")
     return sorted(path.name for path in root.iterdir() if (path / "sample.json").is_file())
@@ -26,19 +28,19 @@ def resolve_version(dataroot: str | Path, version: str | None = None) -> str:
     ``dataroot`` holds.
 
     Raises:
-        FileNotFoundError: ``dataroot`` is missing, holds no version folder, or lacks ``version``.
+        MissingInputError: ``dataroot`` is missing, holds no version folder, or lacks ``version``.
         NotADirectoryError: ``dataroot`` is not a folder.
-        ValueError: ``version`` is None and ``dataroot`` holds several version folders.
+        OptionError: ``version`` is None and ``dataroot`` holds several version folders.
     """
     root = Path(dataroot)
     present = version_folders(root)
     if version is not None:
         if not (root / version).is_dir():
             held = ", ".join(present) if present else "none"
-            raise FileNotFoundError(f"{root} has no version folder {version} (version folders there: {held})")
+            raise MissingInputError(f"{root} has no version folder {version} (version folders there: {held})")
         return version
     if not present:
-        raise FileNotFoundError(f"{root} holds no nuScenes version folder (a folder with sample.json, e.g. v1.0-mini)")
+        raise MissingInputError(f"{root} holds no nuScenes version folder (a folder with sample.json, e.g. v1.0-mini)")
     if len(present) > 1:
-        raise ValueError(f"{root} holds several versions ({', '.join(present)}); choose one with --version")
+        raise OptionError(f"{root} holds several versions ({', '.join(present)}); choose one with --version")
     return present[0]
