@@ -19,10 +19,14 @@ from polarbev.ops.testing import (
     fresh_generator,
     polar_sample_case,
     polar_sample_outputs,
+    polar_sample_tolerances,
     polar_to_cartesian_case,
     polar_to_cartesian_outputs,
+    polar_to_cartesian_tolerances,
     relative_error,
+    ring_conv2d_tolerances,
 )
+from polarbev.ops.tolerance import TF32_ROUNDOFF, assert_elementwise_close, norm_of_bound
 
 pytestmark = pytest.mark.gpu
 
@@ -53,12 +57,21 @@ def sample_problem(batch: int, shape: str, dtype: torch.dtype):
 @pytest.mark.parametrize("shape", list(SHAPES))
 @pytest.mark.parametrize("batch", [1, 4])
 def test_polar_sample_matches_float64_reference(batch, shape, dtype):
+    """Every output within its elementwise rounding bound of the float64 reference of the same rounded
+    inputs, and within the norm bound. ``grad_features`` sums each feature pixel's taps with float32
+    atomics and rounds once into the features' dtype: its bound counts each pixel's taps, and its
+    norm bound is the one that elementwise bound implies (about u = 2^-11 in float16), not a constant.
+    (The constant 1e-2 once failed at 1.1e-2 in float16, which no rounding can explain: the kernel
+    rounds once, at most 4.9e-4 of each element, so the elementwise check names the element.)"""
     case, grad_out, seed = sample_problem(batch, shape, dtype)
     kernel = polar_sample_outputs(ops.polar_sample, case, grad_out)
     expected = polar_sample_outputs(reference.polar_sample, case, grad_out, torch.float64)
+    tolerances = polar_sample_tolerances(case, grad_out, expected)
     for key, value in kernel.items():
         assert value.is_cuda and not value.isnan().any(), key
-        assert relative_error(value, expected[key]) <= TOLERANCE[dtype], f"{key} seed={seed}"
+        assert_elementwise_close(value, expected[key], tolerances[key], f"{key} seed={seed}")
+        norm_bound = norm_of_bound(tolerances[key], expected[key]) if key == "grad_features" else TOLERANCE[dtype]
+        assert relative_error(value, expected[key]) <= norm_bound, f"{key} seed={seed}"
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=str)
@@ -78,8 +91,10 @@ def test_polar_to_cartesian_matches_float64_reference(batch, dtype, deterministi
     ops.set_deterministic(deterministic)
     kernel = polar_to_cartesian_outputs(ops.polar_to_cartesian, polar, indices, grad_out)
     expected = polar_to_cartesian_outputs(reference.polar_to_cartesian, polar, indices, grad_out, torch.float64)
+    tolerances = polar_to_cartesian_tolerances(indices, polar, grad_out, expected)
     for key, value in kernel.items():
         assert relative_error(value, expected[key]) <= TOLERANCE[dtype], f"{key} seed={seed}"
+        assert_elementwise_close(value, expected[key], tolerances[key], f"{key} seed={seed}")
 
 
 def test_inductor_compiles_around_the_ops():
@@ -161,6 +176,11 @@ def test_ring_conv2d_matches_float64_reference_at_every_layer_shape(ring_conv_la
             assert out.dtype == dtype and out.shape == expected.shape and not out.isnan().any(), layer.label
             error = relative_error(out, expected)
             assert error <= RING_TOLERANCE[precision], f"{layer.label} {error=:.2e} seed={seed}"
+            inputs = dict(zip(("x", "weight", "bias", "residual"), args, strict=True))
+            tolerance = ring_conv2d_tolerances(
+                inputs, layer.stride, layer.circular, input_roundoff=TF32_ROUNDOFF if precision == "tf32" else 0.0
+            )["out"]
+            assert_elementwise_close(out, expected, tolerance, f"{layer.label} seed={seed}")
     finally:
         torch.backends.cudnn.allow_tf32 = previous
 
@@ -190,6 +210,13 @@ def test_ring_conv2d_gradients_match_the_reference_on_the_gpu(dtype):
             results[name] = dict(zip(leaves, grads, strict=True))
         # fp32 runs as tf32 (cuDNN's default, which the kernel follows) in the forward and the gradient convolutions
         tolerance = RING_TOLERANCE["bf16" if dtype == torch.bfloat16 else "tf32"]
+        # bf16: a gradient convolution may round split partial sums into bf16 before adding them: two roundings
+        bounds = ring_conv2d_tolerances(
+            tensors, stride, circular, grad_out, roundings=2 if dtype == torch.bfloat16 else 1,
+            input_roundoff=0.0 if dtype == torch.bfloat16 else TF32_ROUNDOFF,
+        )  # fmt: skip
         for key, grad in results["kernel"].items():
+            label = f"grad {key} stride={stride} circular={circular} seed={seed}"
             error = relative_error(grad, results["reference"][key])
-            assert error <= tolerance, f"grad {key} stride={stride} circular={circular} {error=:.2e} seed={seed}"
+            assert error <= tolerance, f"{label} {error=:.2e}"
+            assert_elementwise_close(grad, results["reference"][key], bounds[f"grad_{key}"], label)

@@ -48,10 +48,14 @@ else:
         fresh_generator,
         polar_sample_case,
         polar_sample_outputs,
+        polar_sample_tolerances,
         polar_to_cartesian_case,
         polar_to_cartesian_outputs,
+        polar_to_cartesian_tolerances,
         relative_error,
+        ring_conv2d_tolerances,
     )
+    from polarbev.ops.tolerance import assert_elementwise_close
 
     TOLERANCE = {torch.float32: 1e-5, torch.float16: 1e-2}
     IMAGE = (24, 40)
@@ -101,9 +105,11 @@ else:
         out = ops.polar_sample(features, case.lidar2img, case.cells, heights, weights, image_size=case.image_size)
         first = torch.autograd.grad(out, inputs, grad_out, retain_graph=True)
         second = torch.autograd.grad(out, inputs, grad_out)
+        tolerances = polar_sample_tolerances(case, grad_out, expected)
         for name, grad_first, grad_second in zip(("features", "heights", "camera_weights"), first, second, strict=True):
             for grad in (grad_first, grad_second):
                 assert relative_error(grad, expected[f"grad_{name}"]) <= TOLERANCE[torch.float32], f"{name} {seed=}"
+                assert_elementwise_close(grad, expected[f"grad_{name}"], tolerances[f"grad_{name}"], f"{name} {seed=}")
 
     @pytest.mark.parametrize("name", list(bad_polar_sample_calls()))
     def test_polar_sample_kernel_path_names_the_wrong_argument(name):
@@ -143,9 +149,11 @@ else:
         from_oracle["out"] = oracle_out
         assert expected["out"].abs().sum() > 0 and expected["grad_heights"].abs().sum() > 0
         input_of = {"grad_heights": case.heights, "grad_camera_weights": case.camera_weights}
+        tolerances = polar_sample_tolerances(case, grad_out, expected)
         for key, value in kernel.items():
             assert value.dtype == input_of.get(key, case.features).dtype, key
             assert relative_error(value, expected[key]) <= TOLERANCE[dtype], f"{key} seed={seed}"
+            assert_elementwise_close(value, expected[key], tolerances[key], f"{key} seed={seed}")
             assert relative_error(value, from_oracle[key]) <= TOLERANCE[dtype], f"{key} seed={seed}"
             assert relative_error(from_oracle[key], expected[key]) <= 1e-12, f"{key} seed={seed}"
 
@@ -170,8 +178,10 @@ else:
         kernel = polar_sample_outputs(ops.polar_sample, case, grad_out)
         expected = polar_sample_outputs(reference.polar_sample, case, grad_out, torch.float64)
         assert expected["out"].abs().sum() > 0, f"seed={seed}"
+        tolerances = polar_sample_tolerances(case, grad_out, expected)
         for key, value in kernel.items():
             assert relative_error(value, expected[key]) <= TOLERANCE[torch.float32], f"{key} seed={seed}"
+            assert_elementwise_close(value, expected[key], tolerances[key], f"{key} seed={seed}")
 
     RESAMPLE_CASES = {
         # name: (batch, C, (A, R), (X, Y), dtype)
@@ -197,9 +207,11 @@ else:
             "out": oracle.polar_to_cartesian_forward(polar, indices),
             "grad_polar": oracle.polar_to_cartesian_backward(grad_out, indices, *polar_size),
         }
+        tolerances = polar_to_cartesian_tolerances(indices, polar, grad_out, expected)
         for key, value in kernel.items():
             assert value.dtype == dtype, key
             assert relative_error(value, expected[key]) <= TOLERANCE[dtype], f"{key} seed={seed}"
+            assert_elementwise_close(value, expected[key], tolerances[key], f"{key} seed={seed}")
             assert relative_error(value, from_oracle[key]) <= TOLERANCE[dtype], f"{key} seed={seed}"
 
     def test_opcheck_with_the_kernels():
@@ -271,6 +283,8 @@ else:
         assert expected.abs().sum() > 0, label
         tolerance = TOLERANCE[x.dtype]
         assert relative_error(out, expected) <= tolerance, label
+        inputs = {"x": x, "weight": weight, "bias": bias, "residual": residual}
+        assert_elementwise_close(out, expected, ring_conv2d_tolerances(inputs, stride, circular)["out"], label)
         assert relative_error(out, from_oracle) <= tolerance, label
         assert relative_error(from_oracle, expected) <= 1e-12, label
 
@@ -338,10 +352,14 @@ else:
         out, grads = outputs(ops.ring_conv2d, torch.float32)
         assert "polarbev_ring_conv2d" in type(out.grad_fn).__name__, "the registered op must own the graph"
         expected_out, expected_grads = outputs(reference.ring_conv2d, torch.float64)
+        tolerances = ring_conv2d_tolerances(dict(zip(("x", "weight", "bias", "residual"), inputs, strict=True)),
+                                            stride, circular, grad_out)  # fmt: skip
         assert relative_error(out, expected_out) <= TOLERANCE[torch.float32], f"out seed={seed}"
+        assert_elementwise_close(out, expected_out, tolerances["out"], f"out seed={seed}")
         for name, grad, expected in zip(("x", "weight", "bias", "residual"), grads, expected_grads, strict=True):
             assert grad.dtype == torch.float32 and grad.shape == expected.shape, name
             assert relative_error(grad, expected) <= TOLERANCE[torch.float32], f"grad_{name} seed={seed}"
+            assert_elementwise_close(grad, expected, tolerances[f"grad_{name}"], f"grad_{name} seed={seed}")
 
     RING_X, RING_W = (2, 3, 8, 5), (4, 3, 3, 3)
     RING_CASES = {

@@ -440,7 +440,7 @@ def polar_to_cartesian_tolerances(
     floor beyond the terms' own magnitudes (the reference on |polar| and |grad_out|).
     """
     num_angular, num_radial = polar.shape[2:]
-    a0, a1, r0, r1, _, _ = bilinear_taps(indices.double().cpu(), num_angular, num_radial)
+    a0, a1, r0, r1 = bilinear_taps(indices.double().cpu(), num_angular, num_radial)[:4]
     taps = torch.cat([(a * num_radial + r).flatten() for a in (a0, a1) for r in (r0, r1)])
     counts = torch.bincount(taps, minlength=num_angular * num_radial).double().view(num_angular, num_radial)
     magnitude = polar_to_cartesian_outputs(

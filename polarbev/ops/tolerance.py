@@ -154,3 +154,10 @@ def assert_elementwise_close(out: torch.Tensor, ref: torch.Tensor, tolerance: To
     excess = elementwise_excess(out, ref, tolerance)
     if excess is not None:
         raise AssertionError(excess.message(label))
+
+
+def norm_of_bound(tolerance: Tolerance, ref: torch.Tensor) -> float:
+    """``‖atol + rtol |ref|‖ / ‖ref‖``: the largest norm-relative error (:func:`polarbev.ops.testing.relative_error`)
+    of an output inside ``tolerance`` everywhere, the norm bound the elementwise one implies."""
+    bound = torch.broadcast_to(tolerance.bound(ref), ref.shape)
+    return float(bound.norm() / ref.double().cpu().norm().clamp_min(1e-300))
