@@ -156,8 +156,8 @@ def export_onnx(
 
     Raises:
         InputTypeError, InputValueError: an argument out of range or of the wrong type, named.
-        RuntimeError: the written file's opset is not ``opset`` (the exporter could not convert to
-            it); the file is removed.
+        InputValueError: also when the written file's opset is not ``opset`` (the exporter could not
+            convert to it); the file is removed.
     """
     _check_export_arguments(model, opset, exporter)
     if model.config.model.view_transform == "depth":
@@ -208,14 +208,14 @@ def export_onnx(
 
 def _write_config_metadata(path: Path, config: PolarBEVConfig, opset: int) -> None:
     """Record ``config`` in the ONNX file at ``path``, after checking that it holds opset ``opset``
-    (``RuntimeError`` otherwise, the file removed)."""
+    (``InputValueError`` otherwise, the file removed)."""
     import onnx
 
     proto = onnx.load(str(path))
     written = next((item.version for item in proto.opset_import if item.domain in ("", "ai.onnx")), None)
     if written != opset:
         path.unlink()
-        raise RuntimeError(
+        raise InputValueError(
             f"{path}: asked for ONNX opset {opset}, but the exporter wrote opset {written} (it could not convert "
             f"the model to {opset}); the file was removed; export with opset {written} or {DEFAULT_OPSET}"
         )
