@@ -133,6 +133,7 @@ def corpus(source: Path) -> list[Case]:
             Case(f"{table}-empty-list", table, lambda path: path.write_text("[]"), None),
             Case(f"{table}-deleted", table, Path.unlink, None),
             Case(f"{table}-record-not-an-object", table, _replace_first, "#0"),
+            Case(f"{table}-not-utf8", table, lambda path: path.write_bytes(b'[{"token": "\xff"}]'), None),
         ]
     schema = [(table, fields) for table, fields in RECORD_FIELDS.items()]
     schema += [(table, fields) for table, fields in CAMERA_FIELDS.items()]
@@ -149,7 +150,11 @@ def corpus(source: Path) -> list[Case]:
                 f"{table}-{field}-dangling", table, _edit_first(_set(field, NO_SUCH_TOKEN)), first_label(source, table)
             )
         )
-    cases.append(Case("sample-next-loop", "sample", _edit_first(_loop), first_label(source, "sample")))
+    cases += [
+        Case("sample-next-loop", "sample", _edit_first(_loop), first_label(source, "sample")),
+        Case("map-file-missing", "map", _edit_first(_set("filename", "maps/nowhere.png")), first_label(source, "map")),
+        Case("map-covers-no-log", "map", _edit_first(_set("log_tokens", [])), None),
+    ]
     return cases
 
 
@@ -226,7 +231,7 @@ def test_every_broken_table_is_named(source: Path, tmp_path: Path) -> None:
                 named = named and case.record in message
             if not named or "\n" in message:
                 failures.append(f"{case.name}: {type(error).__name__}: {message}")
-            if case.name.endswith("-deleted") and not isinstance(error, MissingInputError):
+            if case.name.endswith(("-deleted", "-file-missing")) and not isinstance(error, MissingInputError):
                 failures.append(f"{case.name}: expected MissingInputError, got {type(error).__name__}")
         except Exception as error:  # a bare devkit error: what the corpus must never see
             failures.append(f"{case.name}: bare {type(error).__name__}: {error}")
@@ -252,10 +257,13 @@ def test_messages_say_what_was_expected_and_found(source: Path, tmp_path: Path) 
         "category-record-not-an-object": r"category\.json: record #0: expected a record \(a JSON object\), found list",
         "sample-next-loop": r"sample\.json: record \w+: field 'next' is '\w+', a sample already in scene scene-0061",
         "instance-empty-list": r"instance\.json holds no records, but the other annotation table holds \d+",
+        "sample-not-utf8": r"sample\.json: not UTF-8 text \(invalid start byte at byte 12\)",
+        "map-covers-no-log": r"log\.json: record \w+: no record of map\.json lists this log in its log_tokens",
+        "map-file-missing": r"map\.json: record \w+: map file .*nowhere\.png does not exist",
     }
     for name, pattern in expectations.items():
         root = broken_copy(source, tmp_path / name, cases[name])
-        with pytest.raises(DatasetError, match=pattern):
+        with pytest.raises(PolarBEVError, match=pattern):
             NuScenesBEV(root, VERSION, SPLIT, image=INPUT)
 
 

@@ -319,8 +319,8 @@ def diagnose_tables(folder: Path) -> None:
     for record in tables["log"]:
         if record["token"] not in mapped:
             raise DatasetError(
-                f"{folder / 'log'}.json: record {record['token']}: no map record lists this log in its log_tokens; "
-                "expected every log to be covered by a map"
+                f"{folder / 'log'}.json: record {record['token']}: no record of map.json lists this log in its "
+                "log_tokens; expected every log to be covered by a map"
             )
     for record in tables["map"]:
         if not (folder.parent / record["filename"]).is_file():
