@@ -100,8 +100,10 @@ def engine_agreement(
     model: PolarBEV, images: torch.Tensor, lidar2img: torch.Tensor, device: torch.device
 ) -> dict[str, dict[str, float]]:
     """The engine in each of float32, bfloat16 and float16 against the eager float32 model
-    (reference ops on the CPU, kernels on CUDA) on one sample: vehicle IoU of the argmax maps and
-    the largest differences, and how many BatchNorms the engine folded and left."""
+    (reference ops on the CPU, kernels on CUDA) on one sample: :func:`polarbev.inference.agreement`
+    (vehicle IoU of the argmax maps where the eager model finds vehicles, None where it finds none;
+    the largest and mean logit differences and the largest of the other outputs), and how many
+    BatchNorms the engine folded and left."""
     images, lidar2img = images.to(device), lidar2img.to(device)
     with torch.inference_mode(), set_backend("auto"):
         expected = model(images, lidar2img)
