@@ -13,6 +13,7 @@ images of the wrong size or cut short are named by file.
 from __future__ import annotations
 
 import json
+import math
 import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -59,6 +60,14 @@ WRONG_VALUES: dict[FieldKind, Any] = {
     VISIBILITY: 4,
 }
 """A value of the wrong type for each field kind of the schema."""
+
+NON_FINITE_VALUES: dict[FieldKind, Any] = {
+    VECTOR: [math.nan, 0.0, 0.0],
+    EXTENT: [1.0, math.inf, 1.0],
+    QUATERNION: [math.nan, 0.0, 0.0, 1.0],
+    MATRIX: [[math.nan, 0.0, 1.0], [0.0, 1.0, 1.0], [0.0, 0.0, 1.0]],
+}
+"""For each numeric field kind, a value of the right shape holding NaN or infinity (JSON's NaN/Infinity)."""
 
 NO_SUCH_TOKEN = "00000000000000000000000000000000"
 
@@ -144,6 +153,9 @@ def corpus(source: Path) -> list[Case]:
                 Case(f"{table}-{field}-missing", table, _edit_first(_drop(field)), label),
                 Case(f"{table}-{field}-wrong-type", table, _edit_first(_set(field, WRONG_VALUES[kind])), label),
             ]
+            if kind in NON_FINITE_VALUES:
+                edit = _edit_first(_set(field, NON_FINITE_VALUES[kind]))
+                cases.append(Case(f"{table}-{field}-non-finite", table, edit, label))
     for table, field, _target in REFERENCES:
         cases.append(
             Case(
@@ -180,7 +192,7 @@ def test_the_corpus_covers_the_schema(source: Path) -> None:
     assert len(cases) >= 60 and len({case.name for case in cases}) == len(cases)
     kinds = {kind for fields in (*RECORD_FIELDS.values(), *CAMERA_FIELDS.values()) for kind in fields.values()}
     assert kinds <= WRONG_VALUES.keys()
-    assert not any(kind.accepts(value) for kind, value in WRONG_VALUES.items())
+    assert not any(kind.accepts(value) for kind, value in (*WRONG_VALUES.items(), *NON_FINITE_VALUES.items()))
     assert set(RECORD_FIELDS) == set(TABLE_NAMES)
 
 
@@ -256,6 +268,8 @@ def test_messages_say_what_was_expected_and_found(source: Path, tmp_path: Path) 
         rf"'{NO_SUCH_TOKEN}', which names no record of instance\.json",
         "category-record-not-an-object": r"category\.json: record #0: expected a record \(a JSON object\), found list",
         "sample-next-loop": r"sample\.json: record \w+: field 'next' is '\w+', a sample already in scene scene-0061",
+        "ego_pose-translation-non-finite": r"ego_pose\.json: record \w+: field 'translation': expected a list of 3 "
+        r"finite numbers .*, found list \[nan, 0\.0, 0\.0\]",
         "instance-empty-list": r"instance\.json holds no records, but the other annotation table holds \d+",
         "sample-not-utf8": r"sample\.json: not UTF-8 text \(invalid start byte at byte 12\)",
         "map-covers-no-log": r"log\.json: record \w+: no record of map\.json lists this log in its log_tokens",

@@ -45,7 +45,7 @@ from polarbev.data.transforms import (
     quaternion_matrices,
     rigid_inverse,
 )
-from polarbev.errors import DatasetError, MissingInputError
+from polarbev.errors import DatasetError, InputValueError, MissingInputError, OptionError
 from polarbev.geometry import PROJECTION_FAULTS, projection_faults
 
 __all__ = ["NuScenesBEV", "SampleEntry", "check_dataroot", "index_sample", "load_devkit", "split_scene_names"]
@@ -81,7 +81,7 @@ def split_scene_names(version: str, split: str) -> set[str]:
     if version.endswith("mini") and split in ("train", "val"):
         split = f"mini_{split}"
     if split not in splits:
-        raise ValueError(f"unknown split {split!r}; choose one of {sorted(splits)}")
+        raise OptionError(f"unknown split {split!r}; choose one of {sorted(splits)}")
     return set(splits[split])
 
 
@@ -246,7 +246,7 @@ class NuScenesBEV(Dataset):
         if nusc is None:
             nusc = load_devkit(dataroot, version)
         elif nusc.version != version:
-            raise ValueError(f"the given NuScenes object holds {nusc.version}, not the requested {version}")
+            raise InputValueError(f"nusc: the given NuScenes object holds {nusc.version}, not the requested {version}")
         else:
             check_tables(nusc)
         self.nusc = nusc
@@ -254,7 +254,9 @@ class NuScenesBEV(Dataset):
         scenes = [scene for scene in nusc.scene if scene["name"] in wanted]
         if not scenes:
             present = sorted(scene["name"] for scene in nusc.scene)
-            raise ValueError(f"no scene of split {split!r} in {dataroot}/{version} (scenes present: {present})")
+            raise DatasetError(
+                f"{devkit_table_path(nusc, 'scene')}: no scene of split {split!r} (scenes present: {present})"
+            )
         self.entries: list[SampleEntry] = [
             index_sample(nusc, sample) for scene in scenes for sample in scene_samples(nusc, scene)
         ]
