@@ -146,12 +146,11 @@ def devkit_table_path(nusc: NuScenes, table: str) -> Path:
     return table_path(nusc.dataroot, nusc.version, table)
 
 
-def record_label(record: Any, index: int | None = None) -> str:
-    """How a message names a record: its token, or ``#index`` when it has no string token."""
+def record_label(record: Any, index: int) -> str:
+    """How a message names the record at ``index`` of its table: its token, or ``#index`` when it has no
+    string token."""
     token = record.get("token") if isinstance(record, dict) else None
-    if type(token) is str:
-        return token
-    return f"#{index}" if index is not None else "without a token"
+    return token if type(token) is str else f"#{index}"
 
 
 def record_fault(record: Any, fields: Mapping[str, FieldKind]) -> str | None:
@@ -166,8 +165,9 @@ def record_fault(record: Any, fields: Mapping[str, FieldKind]) -> str | None:
     return None
 
 
-def check_record(path: Path, record: Any, fields: Mapping[str, FieldKind], index: int | None = None) -> None:
-    """:class:`DatasetError` naming ``path`` and the record when ``record`` breaks ``fields``."""
+def check_record(path: Path, record: Any, fields: Mapping[str, FieldKind], index: int) -> None:
+    """:class:`DatasetError` naming ``path`` and the record (``index`` in its table) when ``record`` breaks
+    ``fields``."""
     fault = record_fault(record, fields)
     if fault is not None:
         raise DatasetError(f"{path}: record {record_label(record, index)}: {fault}")
