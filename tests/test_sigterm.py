@@ -4,11 +4,13 @@
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 import signal
 import subprocess
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 import torch
@@ -24,7 +26,7 @@ from test_training import (
 from polarbev import cli
 from polarbev.losses import PolarBEVLoss
 from polarbev.ops.testing import fresh_generator
-from polarbev.training import load_checkpoint
+from polarbev.training import Trainer, load_checkpoint
 from polarbev.training.interrupt import StopRequest, exit_status
 
 pytestmark = pytest.mark.slow
@@ -61,6 +63,46 @@ def test_both_signals_set_the_stop_request_and_the_handlers_are_restored():
     assert stop.signal == "SIGTERM" and stop.count == 2, "the first signal names the stop"
     assert {number: signal.getsignal(number) for number in before} == before
     assert (exit_status("SIGINT"), exit_status("SIGTERM")) == (130, 143)
+
+
+def agree_as_rank(rank: int, store: str, received: list[str | None], answers: multiprocessing.Queue) -> None:
+    """One of two gloo ranks: :meth:`Trainer.stop_agreed` after steps 1 and 2 (``log_every`` 2), this
+    rank having received the signal ``received[rank]`` (None: none)."""
+    import torch.distributed as dist
+
+    dist.init_process_group("gloo", init_method=f"file://{store}", rank=rank, world_size=2)
+    trainer = SimpleNamespace(
+        context=SimpleNamespace(distributed=True),
+        cfg=SimpleNamespace(log_every=2),
+        device=torch.device("cpu"),
+        stop=SimpleNamespace(signal=received[rank]),
+        stop_signal=None,
+        position=SimpleNamespace(step=1),
+    )
+    agreed = [Trainer.stop_agreed(trainer)]
+    trainer.position.step = 2
+    agreed.append(Trainer.stop_agreed(trainer))
+    answers.put((rank, agreed, trainer.stop_signal))
+    dist.destroy_process_group()
+
+
+@pytest.mark.parametrize("received", [[None, "SIGTERM"], ["SIGINT", "SIGTERM"], [None, None]])
+def test_ranks_under_ddp_agree_on_stopping_and_on_the_signal(received, tmp_path):
+    """Under ``torchrun`` the ranks stop at the same (log) step with the same exit status: SIGTERM on
+    one rank stops all as SIGTERM (the larger signal number wins over SIGINT elsewhere)."""
+    context = multiprocessing.get_context("fork")
+    answers = context.Queue()
+    store = str(tmp_path / "store")
+    ranks = [context.Process(target=agree_as_rank, args=(rank, store, received, answers)) for rank in range(2)]
+    for process in ranks:
+        process.start()
+    results = dict((rank, (agreed, name)) for rank, agreed, name in (answers.get(timeout=60) for _ in ranks))
+    for process in ranks:
+        process.join(timeout=60)
+    stopping = any(received)
+    expected = ([False, stopping], "SIGTERM" if stopping else None)
+    assert results == {0: expected, 1: expected}
+    assert [process.exitcode for process in ranks] == [0, 0]
 
 
 @pytest.mark.parametrize("stop", SIGNALS)
