@@ -18,15 +18,17 @@ from test_training import (
     assert_same_weights,
     final_weights,
     losses_by_step,
+    tiny_config,
     train_arguments,
     train_command,
     wait_for_logged_steps,
 )
 
+import polarbev.training.loop
 from polarbev import cli
 from polarbev.losses import PolarBEVLoss
 from polarbev.ops.testing import fresh_generator
-from polarbev.training import Trainer, load_checkpoint
+from polarbev.training import Trainer, load_checkpoint, train
 from polarbev.training.interrupt import StopRequest, exit_status
 
 pytestmark = pytest.mark.slow
@@ -150,6 +152,24 @@ def sigterm_in_the_first_step(monkeypatch: pytest.MonkeyPatch) -> None:
         return forward(self, outputs, targets)
 
     monkeypatch.setattr(PolarBEVLoss, "forward", terminated_forward)
+
+
+def test_a_signal_during_the_final_validation_stops_the_run_unvalidated(dataroot, tmp_path, monkeypatch):
+    """The final validation is cut short and not recorded, so the run is "interrupted" (its caller,
+    e.g. the ablation, must not take the run for finished), and resuming validates it."""
+    evaluate = polarbev.training.loop.evaluate
+
+    def terminated_evaluate(*args, **kwargs):
+        os.kill(os.getpid(), signal.SIGTERM)
+        return evaluate(*args, **kwargs)
+
+    monkeypatch.setattr(polarbev.training.loop, "evaluate", terminated_evaluate)
+    result = train(tiny_config(dataroot, tmp_path / "run", steps=1))
+    assert (result["stopped"], result["stop_signal"], result["validation"]) == ("interrupted", "SIGTERM", {})
+    assert load_checkpoint(tmp_path / "run" / "last.pt")["step"] == 1
+    monkeypatch.undo()
+    resumed = train(tiny_config(dataroot, tmp_path / "run", steps=1, resume=str(tmp_path / "run" / "last.pt")))
+    assert resumed["stopped"] == "finished" and "model/mask" in resumed["validation"]
 
 
 def test_sigterm_stops_an_ablation_run_resumably_with_143(dataroot, tmp_path, sigterm_in_the_first_step, capsys):

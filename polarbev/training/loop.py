@@ -19,7 +19,7 @@ from tqdm.auto import tqdm
 
 from polarbev.atomic import remove_stale_temporaries
 from polarbev.config import PolarBEVConfig, apply_overrides, preset
-from polarbev.errors import DiskFullError
+from polarbev.errors import DiskFullError, InputValueError
 from polarbev.filelock import LockedError, file_lock
 from polarbev.losses import PolarBEVLoss
 from polarbev.model import PolarBEV
@@ -307,26 +307,32 @@ class Trainer:
         if not self.context.distributed:
             batches = itertools.takewhile(lambda _: not self.stop.requested, batches)
         progress = self.cfg.progress and self.context.is_main
-        results = evaluate(self.model, batches, self.label_sets, self.device, self.cfg.precision, progress=progress)
+        try:
+            results = evaluate(self.model, batches, self.label_sets, self.device, self.cfg.precision, progress=progress)
+        except InputValueError:
+            if self.stop.requested and not self.context.distributed:
+                return None  # cut short before its first batch: no samples scored
+            raise
         if self.stop.requested and not self.context.distributed:
             return None
         self.last_validation, self.validated_step = results, self.position.step
         self._log({"step": self.position.step, **_flatten(results)})
         return results
 
-    def stop_agreed(self) -> bool:
+    def stop_agreed(self, now: bool = False) -> bool:
         """Whether SIGINT or SIGTERM asked this run to stop now, after the step just done; sets
         :attr:`stop_signal` to the signal's name.
 
         One process: the flag, every step. Under DDP all ranks must stop at the same step, and with
         the same exit status, so the signal numbers (0: none) are max-reduced, at log steps only (a
-        collective costs a device sync): a run under ``torchrun`` stops within ``log_every`` steps
-        of the signal, every rank naming SIGTERM if any rank got it.
+        collective costs a device sync), or ``now`` (every rank must pass it at the same point): a
+        run under ``torchrun`` stops within ``log_every`` steps of the signal, every rank naming
+        SIGTERM if any rank got it.
         """
         if not self.context.distributed:
             self.stop_signal = self.stop.signal
             return self.stop_signal is not None
-        if self.position.step % self.cfg.log_every:
+        if not now and self.position.step % self.cfg.log_every:
             return False
         local = signal.Signals[self.stop.signal] if self.stop.signal else 0
         agreed = max_over_ranks(local, self.device)
@@ -342,9 +348,10 @@ class Trainer:
         ``log_every`` steps and is never saved.
 
         Ctrl-C (SIGINT) or SIGTERM lets the step in flight finish, skips the validation due (or cuts
-        one in progress short, unrecorded), saves the checkpoint and returns with ``stopped`` =
-        "interrupted" and ``stop_signal`` naming the signal; resuming from that checkpoint continues
-        exactly. Further signals while finishing or saving are noted and ignored.
+        one in progress short, unrecorded, the final one too), saves the checkpoint and returns with
+        ``stopped`` = "interrupted" and ``stop_signal`` naming the signal; resuming from that
+        checkpoint continues exactly. Further signals while finishing, saving or plotting are noted
+        and ignored.
 
         Raises:
             DiskFullError: a checkpoint, metrics row or plot could not be written for want of space;
@@ -386,14 +393,15 @@ class Trainer:
             progress.close()
             if stopped != "interrupted" and self.validated_step != self.position.step:
                 self.validate()
+            if stopped != "interrupted" and self.stop_agreed(now=True):
+                stopped = "interrupted"  # during the final validation, which is then cut short and unrecorded
             if self.saved_step != self.position.step:
                 self.save()
-        checkpoint = self.output_dir / CHECKPOINT_NAME if self.context.is_main else None
-        if stopped == "interrupted" and self.context.is_main:
-            step, name = self.position.step, self.stop_signal
-            LOGGER.warning("%s: stopped after step %d; saved %s (continue: --resume)", name, step, checkpoint)
-        with self._resumable_on_full_disk():
-            plot = self._plot()
+            checkpoint = self.output_dir / CHECKPOINT_NAME if self.context.is_main else None
+            if stopped == "interrupted" and self.context.is_main:
+                step, name = self.position.step, self.stop_signal
+                LOGGER.warning("%s: stopped after step %d; saved %s (continue: --resume)", name, step, checkpoint)
+            plot = self._plot()  # a signal now only prints its note: the run is saved and about to return
         return {
             "step": self.position.step,
             "stopped": stopped,
