@@ -21,7 +21,7 @@ from nuscenes.nuscenes import NuScenes
 from polarbev.config import ImageConfig, PolarBEVConfig, preset, with_model
 from polarbev.data import NuScenesBEV
 from polarbev.data.synthetic import write_synthetic_dataset
-from polarbev.errors import InputValueError, NonFiniteWeightsError
+from polarbev.errors import DatasetError, InputValueError, NonFiniteWeightsError
 from polarbev.geometry import projection_faults, ring_rig_lidar2img
 from polarbev.inference import optimize
 from polarbev.model import PolarBEV
@@ -210,12 +210,15 @@ def nusc(tmp_path_factory: pytest.TempPathFactory) -> NuScenes:
     ],
 )
 def test_the_dataset_rejects_calibration_that_cannot_project(nusc, monkeypatch, camera, intrinsic, fault):
+    """At construction, naming the calibrated_sensor record, its camera and sample, before any batch."""
     sample = nusc.sample[0]
     sensor = nusc.get("calibrated_sensor", nusc.get("sample_data", sample["data"][camera])["calibrated_sensor_token"])
     monkeypatch.setitem(sensor, "camera_intrinsic", intrinsic)
-    dataset = NuScenesBEV(nusc.dataroot, "v1.0-mini", "train", image=ImageConfig(height=64, width=128), nusc=nusc)
-    with raises_one_line(ValueError, f"sample {sample['token']}: lidar2img of ['{camera}'] has {fault}"):
-        dataset[0]
+    record = f"calibrated_sensor.json: record {sensor['token']}"
+    # non-finite entries already fail the record's schema, which names the field; the others its projection
+    where = "field 'camera_intrinsic'" if fault == "non-finite entries" else f"({camera} of sample {sample['token']}"
+    with raises_one_line(DatasetError, record, where):
+        NuScenesBEV(nusc.dataroot, "v1.0-mini", "train", image=ImageConfig(height=64, width=128), nusc=nusc)
 
 
 # ---------------------------------------------------------------------------------------

@@ -123,8 +123,8 @@ def tiny_model():
 @pytest.mark.parametrize(
     ("images", "lidar2img", "message"),
     [
-        (torch.zeros(1, 6, 3, 64, 100), torch.zeros(1, 6, 4, 4), r"\(B, N, 3, 64, 128\)"),
-        (torch.zeros(6, 3, 64, 128), torch.zeros(1, 6, 4, 4), r"images must be \(B, N, 3, 64, 128\)"),
+        (torch.zeros(1, 6, 3, 64, 100), torch.zeros(1, 6, 4, 4), r"\(B, 6, 3, 64, 128\) for this model, got"),
+        (torch.zeros(6, 3, 64, 128), torch.zeros(1, 6, 4, 4), r"images must be \(B, 6, 3, 64, 128\)"),
         (torch.zeros(1, 6, 3, 64, 128), torch.zeros(1, 6, 3, 4), r"lidar2img must be \(B, N, 4, 4\)"),
         (torch.zeros(1, 6, 3, 64, 128), torch.zeros(1, 5, 4, 4), "camera/batch mismatch"),
         (torch.zeros(1, 5, 3, 64, 128), torch.zeros(1, 5, 4, 4), "built for 6 cameras"),
@@ -148,18 +148,19 @@ def test_non_finite_calibration_is_rejected_under_debug_checks(tiny_model, monke
         tiny_model(torch.zeros(1, 6, 3, 64, 128), nan_calibration())
 
 
-def test_calibration_values_are_not_read_without_debug_checks(monkeypatch):
+def test_without_debug_checks_only_cpu_calibration_is_read_and_only_for_non_finite_entries(monkeypatch):
+    """On the CPU reading values costs no device sync, so non-finite entries are refused there; the
+    costlier projection faults (a zero depth row) wait for POLARBEV_DEBUG=1 on every device."""
     monkeypatch.delenv("POLARBEV_DEBUG", raising=False)
-    read = []
-    isfinite = torch.isfinite
-
-    def recording_isfinite(tensor: torch.Tensor) -> torch.Tensor:
-        read.append(tensor)
-        return isfinite(tensor)
-
-    monkeypatch.setattr(torch, "isfinite", recording_isfinite)
-    check_inputs(torch.zeros(1, 6, 3, 64, 128), nan_calibration(), cfg.tiny())  # the NaN passes unseen
-    assert read == [], "check_inputs read tensor values (a device sync) without POLARBEV_DEBUG=1"
+    images = torch.zeros(1, 6, 3, 64, 128)
+    with pytest.raises(ValueError, match=r"lidar2img has non-finite entries at \(batch, camera\) \[\[0, 4\]\]"):
+        check_inputs(images, nan_calibration(), cfg.tiny())
+    flat = ring_rig_lidar2img(6, (64, 128)).unsqueeze(0).clone()
+    flat[0, 2, 2, :3] = 0.0  # a zero depth row: finite, passes unseen without debug checks
+    check_inputs(images, flat, cfg.tiny())
+    monkeypatch.setenv("POLARBEV_DEBUG", "1")
+    with pytest.raises(ValueError, match="zero depth row"):
+        check_inputs(images, flat, cfg.tiny())
 
 
 def test_pretrained_weights_load_from_a_local_file(tmp_path, caplog):
