@@ -12,7 +12,8 @@ import glob
 import os
 import shutil
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import BinaryIO
 
@@ -75,12 +76,14 @@ def _previous_state(path: Path) -> str:
     return f"the previous {path.name} is intact" if path.exists() else f"no {path.name} was written"
 
 
-def atomic_write(path: str | Path, writer: Callable[[BinaryIO], object]) -> Path:
-    """Write ``path`` through ``writer(binary_file)`` into a temporary file beside it, fsync, rename.
+@contextmanager
+def atomic_path(path: str | Path) -> Iterator[Path]:
+    """A temporary file beside ``path`` for the ``with`` block to write by name (exporters that take a
+    file name); when the block ends without error it is fsynced and renamed to ``path``.
 
     The file gets the mode a plain ``open(path, "w")`` would give it (0666 less the user's umask),
-    not the private 0600 of a temporary file. On any failure the temporary file is removed and
-    ``path`` is left as it was.
+    not the private 0600 of a temporary file. On any failure, of the block or of the fsync and
+    rename, the temporary file is removed and ``path`` is left as it was.
 
     Raises:
         DiskFullError: the write (creating, writing, flushing, renaming) failed for want of space
@@ -91,11 +94,11 @@ def atomic_write(path: str | Path, writer: Callable[[BinaryIO], object]) -> Path
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         handle, name = tempfile.mkstemp(prefix=_temporary_prefix(path), suffix=TEMPORARY_SUFFIX, dir=path.parent)
+        os.close(handle)
         temporary = Path(name)
-        with open(handle, "wb") as file:
-            os.fchmod(file.fileno(), 0o666 & ~_umask())
-            writer(file)
-            file.flush()
+        yield temporary
+        os.chmod(temporary, 0o666 & ~_umask())
+        with open(temporary, "rb+") as file:
             os.fsync(file.fileno())
         os.replace(temporary, path)
     except BaseException as error:
@@ -105,7 +108,14 @@ def atomic_write(path: str | Path, writer: Callable[[BinaryIO], object]) -> Path
         if cause is not None:
             raise disk_full_error(path, cause, _previous_state(path)) from error
         raise
-    return path
+
+
+def atomic_write(path: str | Path, writer: Callable[[BinaryIO], object]) -> Path:
+    """Write ``path`` through ``writer(binary_file)`` into a temporary file beside it, fsync, rename
+    (:func:`atomic_path`, which see for the errors)."""
+    with atomic_path(path) as temporary, open(temporary, "wb") as file:
+        writer(file)
+    return Path(path)
 
 
 def atomic_write_text(path: str | Path, text: str) -> Path:

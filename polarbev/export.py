@@ -34,6 +34,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from polarbev.atomic import atomic_path
 from polarbev.config import PolarBEVConfig
 from polarbev.errors import InputTypeError, InputValueError
 from polarbev.geometry import ring_rig_lidar2img
@@ -157,7 +158,9 @@ def export_onnx(
     Raises:
         InputTypeError, InputValueError: an argument out of range or of the wrong type, named.
         InputValueError: also when the written file's opset is not ``opset`` (the exporter could not
-            convert to it); the file is removed.
+            convert to it); nothing is written.
+        DiskFullError: the disk filled while writing; a previous file at ``path`` is intact (the file
+            is written beside it and renamed into place when complete, :func:`polarbev.atomic.atomic_path`).
     """
     _check_export_arguments(model, opset, exporter)
     if model.config.model.view_transform == "depth":
@@ -169,14 +172,13 @@ def export_onnx(
     if exporter == "dynamo" and importlib.util.find_spec("onnxscript") is None:
         raise ImportError("the dynamo ONNX exporter needs onnxscript: pip install 'polarbev[export]'")
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     cpu_model = model if next(model.parameters()).device.type == "cpu" else copy.deepcopy(model).cpu()
     images, lidar2img = example if example is not None else example_inputs(model.config)
     images, lidar2img = cpu_model.normalize(images.cpu(), torch.float32).float(), lidar2img.cpu().float()
     _check_example(cpu_model, images, lidar2img)
     # The exporters restore the wrapper's training flag recursively afterwards: build it in eval mode.
     wrapper = FlatOutputs(cpu_model).eval()
-    with set_backend("reference"), torch.no_grad(), warnings.catch_warnings():
+    with atomic_path(path) as written, set_backend("reference"), torch.no_grad(), warnings.catch_warnings():
         warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)
         if exporter == "dynamo":
             batch = torch.export.Dim("batch", min=1, max=1024)
@@ -190,39 +192,38 @@ def export_onnx(
                 dynamic_shapes=({0: batch}, {0: batch}),
                 verbose=False,
             )
-            program.save(str(path))
+            program.save(str(written))
         else:
             torch.onnx.export(
                 wrapper,
                 (images, lidar2img),
-                str(path),
+                str(written),
                 dynamo=False,
                 opset_version=opset,
                 input_names=list(INPUT_NAMES),
                 output_names=list(OUTPUT_NAMES),
                 dynamic_axes={name: {0: "batch"} for name in INPUT_NAMES + OUTPUT_NAMES},
             )
-    _write_config_metadata(path, model.config, opset)
+        _write_config_metadata(written, path, model.config, opset)
     return path
 
 
-def _write_config_metadata(path: Path, config: PolarBEVConfig, opset: int) -> None:
-    """Record ``config`` in the ONNX file at ``path``, after checking that it holds opset ``opset``
-    (``InputValueError`` otherwise, the file removed)."""
+def _write_config_metadata(written: Path, path: Path, config: PolarBEVConfig, opset: int) -> None:
+    """Record ``config`` in the ONNX file ``written`` (the temporary file of ``path``), after checking
+    that it holds opset ``opset`` (``InputValueError`` naming ``path`` otherwise; nothing is kept)."""
     import onnx
 
-    proto = onnx.load(str(path))
-    written = next((item.version for item in proto.opset_import if item.domain in ("", "ai.onnx")), None)
-    if written != opset:
-        path.unlink()
+    proto = onnx.load(str(written))
+    found = next((item.version for item in proto.opset_import if item.domain in ("", "ai.onnx")), None)
+    if found != opset:
         raise InputValueError(
-            f"{path}: asked for ONNX opset {opset}, but the exporter wrote opset {written} (it could not convert "
-            f"the model to {opset}); the file was removed; export with opset {written} or {DEFAULT_OPSET}"
+            f"{path}: asked for ONNX opset {opset}, but the exporter wrote opset {found} (it could not convert "
+            f"the model to {opset}); nothing was written; export with opset {found} or {DEFAULT_OPSET}"
         )
     entry = next((item for item in proto.metadata_props if item.key == CONFIG_METADATA_KEY), None)
     entry = entry or proto.metadata_props.add()
     entry.key, entry.value = CONFIG_METADATA_KEY, json.dumps(config.to_dict())
-    onnx.save(proto, str(path))
+    onnx.save(proto, str(written))
 
 
 class OnnxPolarBEV:

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import torch
 
+from polarbev.atomic import atomic_path
 from polarbev.config import PRESETS, preset
 from polarbev.options import INPUT_PATH, OUTPUT_PATH, DeviceOption, Number
 
@@ -109,7 +110,8 @@ def run(args: argparse.Namespace) -> int:
     if args.torch_export:
         stage(f"tracing torch.export on {device}")
         program = export_program(model.to(device), example_inputs(model.config, device=device))
-        torch.export.save(program, args.torch_export)
+        with atomic_path(args.torch_export) as written:
+            torch.export.save(program, written)
         ops = sorted(custom_ops_in(program)) or "none (reference path)"
         print(f"wrote {Path(args.torch_export)} (torch.export on {device}; polarbev custom ops: {ops})")
     return status

@@ -1,10 +1,14 @@
 """ONNX export (both exporters) checked with onnxruntime, shape validation, and torch.export."""
 
+import errno
+from pathlib import Path
+
 import pytest
 import torch
 
 from polarbev import PolarBEV, preset
 from polarbev.config import with_model
+from polarbev.errors import DiskFullError
 from polarbev.export import (
     FlatOutputs,
     OnnxPolarBEV,
@@ -86,6 +90,28 @@ def test_export_arguments_out_of_range_are_refused_before_exporting(model, tmp_p
     with pytest.raises(error, match=message):
         export_onnx(model, tmp_path / "never.onnx", opset=opset, exporter=exporter)
     assert not (tmp_path / "never.onnx").exists()
+
+
+@pytest.mark.parametrize("exporter", ["torchscript", "dynamo"])
+def test_an_export_that_fills_the_disk_keeps_the_previous_file_and_leaves_no_temporary(
+    model, tmp_path, monkeypatch, exporter
+):
+    previous = tmp_path / "model.onnx"
+    previous.write_bytes(b"the previous export")
+
+    def export_filling_the_disk(module, args, f=None, **kwargs):
+        if f is None:  # the dynamo exporter returns a program whose save writes the file
+            return type("Program", (), {"save": lambda self, name: export_filling_the_disk(module, args, name)})()
+        Path(f).write_bytes(b"half an ONNX file")
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(torch.onnx, "export", export_filling_the_disk)
+    with pytest.raises(
+        DiskFullError, match=r"^disk full: writing .*model\.onnx failed .* the previous model\.onnx is intact$"
+    ):
+        export_onnx(model, previous, exporter=exporter)
+    assert previous.read_bytes() == b"the previous export"
+    assert sorted(tmp_path.iterdir()) == [previous], "the temporary file must be removed"
 
 
 def test_torch_export_runs_any_batch_and_keeps_the_fused_ops_as_custom_ops(model, monkeypatch, tmp_path):
