@@ -18,7 +18,7 @@ from __future__ import annotations
 import json
 import math
 import reprlib
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -226,21 +226,28 @@ def annotation_fault(tables: Mapping[str, Sequence[Any]]) -> str | None:
     return None
 
 
+def check_table_contents(folder: Path, tables: dict[str, Any], record_tables: Iterable[str]) -> None:
+    """Check the ``tables`` (name -> content) read from the version folder ``folder``: each a list of
+    records, empty only where allowed, the annotations beside their instances, and every record of
+    ``record_tables`` against :data:`RECORD_FIELDS`; :class:`DatasetError` names the table file and
+    the record."""
+    for table, records in tables.items():
+        fault = table_fault(table, records)
+        if fault is not None:
+            raise DatasetError(f"{folder / table}.json: {fault}")
+    fault = annotation_fault(tables)
+    if fault is not None:
+        raise DatasetError(f"{folder}: {fault}")
+    for table in record_tables:
+        for index, record in enumerate(tables[table]):
+            check_record(folder / f"{table}.json", record, RECORD_FIELDS[table], index)
+
+
 def check_tables(nusc: NuScenes) -> None:
     """The cheap whole-table checks of a loaded devkit (see the module docstring); :class:`DatasetError`
     names the table file and the record."""
     tables = {table: getattr(nusc, table) for table in TABLE_NAMES}
-    for table, records in tables.items():
-        fault = table_fault(table, records)
-        if fault is not None:
-            raise DatasetError(f"{devkit_table_path(nusc, table)}: {fault}")
-    fault = annotation_fault(tables)
-    if fault is not None:
-        raise DatasetError(f"{Path(nusc.dataroot) / nusc.version}: {fault}")
-    for table in WHOLE_TABLES:
-        path, fields = devkit_table_path(nusc, table), RECORD_FIELDS[table]
-        for index, record in enumerate(tables[table]):
-            check_record(path, record, fields, index)
+    check_table_contents(Path(nusc.dataroot) / nusc.version, tables, WHOLE_TABLES)
 
 
 def check_dataroot(dataroot: str | Path, version: str) -> None:
@@ -297,16 +304,7 @@ def diagnose_tables(folder: Path) -> None:
     a parse error, a table that is not a list or is empty, a record that breaks :data:`RECORD_FIELDS`,
     a token that names no record (:data:`REFERENCES`), a log no map covers. Returns when all is well."""
     tables = {table: _parse_table(folder / f"{table}.json") for table in TABLE_NAMES}
-    for table, records in tables.items():
-        fault = table_fault(table, records)
-        if fault is not None:
-            raise DatasetError(f"{folder / table}.json: {fault}")
-    fault = annotation_fault(tables)
-    if fault is not None:
-        raise DatasetError(f"{folder}: {fault}")
-    for table, records in tables.items():
-        for index, record in enumerate(records):
-            check_record(folder / f"{table}.json", record, RECORD_FIELDS[table], index)
+    check_table_contents(folder, tables, TABLE_NAMES)
     tokens = {table: {record["token"] for record in records} for table, records in tables.items()}
     for table, field, target in REFERENCES:
         for record in tables[table]:
