@@ -19,13 +19,9 @@ import threading
 from types import FrameType, TracebackType
 from typing import Any
 
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
-"""The signals :class:`StopRequest` turns into a request to stop after the current step."""
+from polarbev.signals import STOP_SIGNALS, exit_status
 
-
-def exit_status(stop_signal: str) -> int:
-    """The exit status of a run that the signal named ``stop_signal`` (``"SIGINT"``, ``"SIGTERM"``) stopped."""
-    return 128 + signal.Signals[stop_signal]
+__all__ = ["STOP_SIGNALS", "StopRequest", "StoppedBySignal", "exit_status", "ignore_interrupts"]
 
 
 def _sender(signum: int) -> str:

@@ -32,9 +32,9 @@ from types import FrameType, TracebackType
 from typing import Any
 
 from polarbev.errors import WorkerError
+from polarbev.signals import STOP_SIGNALS, exit_status
 
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
-TERMINATED_STATUS = 128 + signal.SIGTERM
+TERMINATED_STATUS = exit_status("SIGTERM")
 """Exit status after SIGTERM (143, as shells report a process ended by it)."""
 EXIT_TIMEOUT_S = 5.0
 """How long a worker told to stop may take to exit before it is killed."""
