@@ -2,7 +2,9 @@
 
 Plain tensors in, tensors out: this package knows nothing about the model and imports nothing
 from ``polarbev``. Importing it does not import triton; its op modules (``polar_sample``,
-``polar_to_cartesian``) do.
+``polar_to_cartesian``) do. Every forward kernel launches through ``torch.library.wrap_triton``:
+a plain launch in eager mode, a recorded Triton kernel call while ``torch.compile`` or AOTInductor
+traces the op (the ops register their forwards with ``torch.library.triton_op``).
 """
 
 import os

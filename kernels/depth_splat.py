@@ -28,6 +28,7 @@ from __future__ import annotations
 import torch
 import triton
 import triton.language as tl
+from torch.library import wrap_triton
 
 from ._common import new_output, tuning_configs
 
@@ -168,7 +169,7 @@ def depth_splat_forward(
     out = new_output((batch, num_angular, num_radial, channels), features.dtype, features.device, poison)
     if out.numel() > 0:
         cells, block_c = batch * num_angular * num_radial, channel_block(channels)
-        _depth_splat_fwd_kernel[(cells, triton.cdiv(channels, block_c))](
+        wrap_triton(_depth_splat_fwd_kernel)[(cells, triton.cdiv(channels, block_c))](
             depth.contiguous(), features.contiguous(), order.contiguous(), cell_starts.contiguous(), out, channels,
             bins * height * width, height * width, cells, depth.numel(), BLOCK_C=block_c,
         )  # fmt: skip

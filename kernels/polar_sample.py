@@ -22,6 +22,7 @@ from __future__ import annotations
 import torch
 import triton
 import triton.language as tl
+from torch.library import wrap_triton
 
 from ._common import new_output, tuning_configs
 from .segment_gather import gather_by_key
@@ -339,7 +340,7 @@ def polar_sample_forward(
     points = cells.shape[0]
     out = new_output((batch, points, channels), features.dtype, features.device, poison)
     if out.numel() > 0:
-        _polar_sample_fwd_kernel[_grid(points, batch)](
+        wrap_triton(_polar_sample_fwd_kernel)[_grid(points, batch)](
             *inputs, out, points, cameras, feat_h, feat_w, channels, *_geometry(features, image_size),
             MIN_DEPTH=min_depth, BLOCK_C=triton.next_power_of_2(channels),
         )  # fmt: skip

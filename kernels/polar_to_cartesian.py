@@ -17,6 +17,7 @@ from __future__ import annotations
 import torch
 import triton
 import triton.language as tl
+from torch.library import wrap_triton
 
 from ._common import new_output, tuning_configs
 from .segment_gather import gather_by_key
@@ -148,7 +149,7 @@ def polar_to_cartesian_forward(
     out = new_output((batch, channels, out_x, out_y), polar.dtype, polar.device, poison)
     if out.numel() > 0:
         maps, cells = batch * channels, out_x * out_y
-        _polar_to_cartesian_fwd_kernel[_grid(maps, cells)](
+        wrap_triton(_polar_to_cartesian_fwd_kernel)[_grid(maps, cells)](
             polar.contiguous(), sample_indices.float().contiguous(), out, maps, cells,
             *_polar_sizes(num_angular, num_radial),
         )  # fmt: skip

@@ -15,6 +15,7 @@ from __future__ import annotations
 import torch
 import triton
 import triton.language as tl
+from torch.library import wrap_triton
 
 from ._common import new_output, tuning_configs
 
@@ -141,7 +142,7 @@ def ring_conv2d_forward(
         def grid(meta: dict) -> tuple[int, int]:
             return (triton.cdiv(cells, meta["BLOCK_M"]), triton.cdiv(out_channels, meta["BLOCK_N"]))
 
-        _ring_conv2d_fwd_kernel[grid](
+        wrap_triton(_ring_conv2d_fwd_kernel)[grid](
             _cells_last(x), weight, None if bias is None else bias.contiguous(),
             None if residual is None else _cells_last(residual), out,
             cells, num_angular, num_radial, out_angular, out_radial, in_channels, out_channels,

@@ -10,7 +10,7 @@ import time
 import pytest
 import torch
 
-from polarbev import cli
+from polarbev import cli, sources
 from polarbev.benchmark import provenance, registry, render, store
 from polarbev.benchmark.registry import BenchCase, Context, Measured, Variant, latency_variant
 from polarbev.benchmark.runner import run_case, run_suites
@@ -214,14 +214,14 @@ def test_the_provenance_names_the_commit_and_the_code(monkeypatch, tmp_path):
     source = tmp_path / "pkg" / "module.py"
     source.parent.mkdir()
     source.write_text("x = 1\n")
-    monkeypatch.setattr(provenance, "package_sources", lambda: [source])
-    before = provenance.source_hash()
+    monkeypatch.setattr(sources, "package_sources", lambda: [source])
+    before = sources.source_hash()
     source.write_text("x = 2\n")
-    assert provenance.source_hash() != before
+    assert sources.source_hash() != before
 
 
 def test_the_package_sources_include_the_kernels():
-    names = {f"{path.parent.name}/{path.name}" for path in provenance.package_sources()}
+    names = {f"{path.parent.name}/{path.name}" for path in sources.package_sources()}
     assert "polarbev/__init__.py" in names and "kernels/__init__.py" in names
 
 

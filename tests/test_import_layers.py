@@ -26,7 +26,7 @@ PACKAGE_INIT = "__init__"
 
 LAYERS: dict[int, set[str]] = {
     0: {"kernels"},
-    1: {"errors", "signals", "atomic", "fields", "filelock", "options", "devices", "runtime", "assets"},
+    1: {"errors", "signals", "atomic", "fields", "filelock", "options", "devices", "runtime", "assets", "sources"},
     2: {"config", "geometry"},
     3: {"reference", "ops"},
     4: {"model", "losses", "metrics", "postprocess", "viz", PACKAGE_INIT},
@@ -39,11 +39,11 @@ LAYERS: dict[int, set[str]] = {
 """Layer -> its units: a unit imports units of its own layer or lower ones only.
 
 0: the Triton kernels (they import nothing of the package); 1: the leaf helpers (errors, signals, atomic
-files, locks, option types, devices, the runtime switches) and the shipped files; 2: the configuration
-and the BEV geometry; 3: the reference and fused ops; 4: the model, its losses and metrics, what decodes
-and draws its outputs, and the package's own names; 5: running it (inference engine, datasets, export);
-6: training; 7: what trains or times models for a report (benchmarks, ablations, the demo); 8: the
-sub-commands; 9: the command line.
+files, locks, option types, devices, the runtime switches, the package's source hash) and the shipped files;
+2: the configuration and the BEV geometry; 3: the reference and fused ops; 4: the model, its losses and
+metrics, what decodes and draws its outputs, and the package's own names; 5: running it (inference engine,
+datasets, export); 6: training; 7: what trains or times models for a report (benchmarks, ablations, the demo);
+8: the sub-commands; 9: the command line.
 """
 
 COMMANDS_IMPORTERS = {"cli", "__main__"}

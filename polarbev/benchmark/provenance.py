@@ -5,7 +5,6 @@ See ``docs/benchmarks.md``."""
 from __future__ import annotations
 
 import datetime
-import hashlib
 import platform
 import shutil
 import subprocess
@@ -17,9 +16,7 @@ import torch
 
 import polarbev
 from polarbev import runtime
-
-SOURCE_SUFFIXES = (".py",)
-"""The files whose contents :func:`source_hash` digests."""
+from polarbev.sources import package_folders, source_hash
 
 
 def _command_output(command: list[str], cwd: Path | None = None) -> str | None:
@@ -31,28 +28,6 @@ def _command_output(command: list[str], cwd: Path | None = None) -> str | None:
     except (OSError, subprocess.SubprocessError):
         return None
     return result.stdout.strip() or None
-
-
-def package_folders() -> list[Path]:
-    """The package's folder and that of its kernels (they install as ``polarbev.kernels``)."""
-    from polarbev import kernels
-
-    return sorted({Path(polarbev.__file__).resolve().parent, Path(kernels.__file__).resolve().parent})
-
-
-def package_sources() -> list[Path]:
-    """The package's source files, the kernels included, sorted."""
-    return sorted(path for root in package_folders() for path in root.rglob("*") if path.suffix in SOURCE_SUFFIXES)
-
-
-def source_hash() -> str:
-    """The first 12 hex digits of the SHA-256 of every source file's path (relative to its package)
-    and contents: equal hashes mean the same code ran, whatever git said."""
-    digest = hashlib.sha256()
-    for path in package_sources():
-        digest.update(f"{path.parent.name}/{path.name}\0".encode())
-        digest.update(path.read_bytes())
-    return digest.hexdigest()[:12]
 
 
 def git_commit(directory: Path, sources: list[Path]) -> str | None:

@@ -1,8 +1,31 @@
-"""Fast inference of a trained PolarBEV model: BatchNorm folding, merged heads, channels-last
-weights, a chosen dtype and a CUDA graph per input shape, behind one call (:func:`optimize`)."""
+"""Fast inference of a trained PolarBEV model.
 
-from polarbev.inference.agreement import agreement
-from polarbev.inference.engine import InferenceEngine, optimize
-from polarbev.inference.folding import fold_batchnorms
+:func:`optimize` builds an :class:`InferenceEngine` (BatchNorm folding, merged heads, channels-last
+weights, a chosen dtype, a CUDA graph per input shape, optionally ``torch.compile`` with a warm-start
+cache); :func:`package_engine` compiles it ahead of time into an AOTInductor package, which
+:func:`load_package` runs without the model code. Names are imported on first use, so that
+``from polarbev.inference import load_package`` imports neither the model nor a compiler.
+"""
 
-__all__ = ["InferenceEngine", "agreement", "fold_batchnorms", "optimize"]
+import importlib
+from typing import Any
+
+_HOMES = {
+    "InferenceEngine": "polarbev.inference.engine",
+    "optimize": "polarbev.inference.engine",
+    "agreement": "polarbev.inference.agreement",
+    "fold_batchnorms": "polarbev.inference.folding",
+    "package_engine": "polarbev.inference.aoti_package",
+    "PackagedEngine": "polarbev.inference.aoti_runner",
+    "PackageSpec": "polarbev.inference.aoti_runner",
+    "load_package": "polarbev.inference.aoti_runner",
+}
+"""Public name -> the module defining it."""
+
+__all__ = sorted(_HOMES)
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _HOMES:
+        raise AttributeError(f"module 'polarbev.inference' has no attribute {name!r}")
+    return getattr(importlib.import_module(_HOMES[name]), name)

@@ -6,6 +6,7 @@ import contextlib
 import copy
 import dataclasses
 import logging
+import time
 from collections.abc import Callable, Iterator
 
 import torch
@@ -13,13 +14,14 @@ from torch import nn
 
 from polarbev import runtime
 from polarbev.errors import InputValueError
+from polarbev.inference.compile_cache import CachedCompile, CompileCache, tagged
 from polarbev.inference.folding import fold_batchnorms
 from polarbev.inference.graphs import CapturedCall
 from polarbev.inference.heads import MergedHeads, split_heads
 from polarbev.inference.ring_conv_choice import choose_ring_conv_kernels
 from polarbev.model import PolarBEV
 from polarbev.model.finite import check_finite_weights
-from polarbev.model.ring_layers import fuse_epilogues
+from polarbev.model.ring_layers import RingConv2d, fuse_epilogues
 from polarbev.model.validation import check_runner_inputs, model_spec
 
 LOGGER = logging.getLogger(__name__)
@@ -74,6 +76,7 @@ class InferenceEngine(nn.Module):
         compile: bool,
         copy_outputs: bool,
         time_ring_convs: bool,
+        compile_cache: bool,
     ) -> None:
         super().__init__()
         weight = model.image_encoder.stem[0].weight
@@ -102,17 +105,41 @@ class InferenceEngine(nn.Module):
             self.register_buffer("positional", positional.clone(), persistent=False)
             self.register_buffer("content", content.clone(memory_format=torch.channels_last), persistent=False)
             self.register_buffer("height_logit", height_logit.clone(), persistent=False)
-        self.ring_conv_choices: list[dict] = []
-        if time_ring_convs and on_cuda and runtime.backend() == "auto":
-            example = self._convert(example_images, example_lidar2img, self.dtype)
-            self.ring_conv_choices = choose_ring_conv_kernels(
-                self.model, lambda: self.forward_tensors(*example), self.device
-            )
+        time_ring_convs = time_ring_convs and on_cuda and runtime.backend() == "auto"
+        cache = None
+        if compile and compile_cache:
+            fields = {"config": self.config, "images": list(example_images.shape), "dtype": self.dtype,
+                      "channels_last": channels_last, "cuda_graph": self.cuda_graph,
+                      "time_ring_convs": time_ring_convs, "backend": runtime.backend()}  # fmt: skip
+            cache = CompileCache(fields, self.device)
+        cached = cache.load() if cache is not None else None
+        convs = [module for module in self.model.modules() if isinstance(module, RingConv2d)]
+        if cached is not None and len(cached.ring_conv_kernels) == len(convs):
+            for conv, kernel in zip(convs, cached.ring_conv_kernels, strict=True):
+                conv.use_kernel = kernel
+            self.ring_conv_choices = cached.ring_conv_choices
+        else:
+            self.ring_conv_choices = self._choose_ring_convs(example_images, example_lidar2img, time_ring_convs)
         self.run: Callable[[torch.Tensor, torch.Tensor], Tensors] = self.forward_tensors
         if compile:
-            self.run = torch.compile(self.forward_tensors, dynamic=False)
+            self.run = tagged(torch.compile(self.forward_tensors, dynamic=False))
         self._graphs: dict[tuple[int, int], CapturedCall] = {}
+        started = time.perf_counter()
         self._check_range(self(example_images, example_lidar2img))
+        if compile:
+            LOGGER.info("compiled engine ready in %.1f s", time.perf_counter() - started)
+        if cache is not None and cached is None:
+            cache.save(CachedCompile([conv.use_kernel for conv in convs], self.ring_conv_choices))
+
+    def _choose_ring_convs(
+        self, example_images: torch.Tensor, example_lidar2img: torch.Tensor, time_ring_convs: bool
+    ) -> list[dict]:
+        """Time every ring-conv shape when ``time_ring_convs`` (:func:`choose_ring_conv_kernels`) and
+        return its rows; [] (every ring conv runs the kernel) otherwise."""
+        if not time_ring_convs:
+            return []
+        example = self._convert(example_images, example_lidar2img, self.dtype)
+        return choose_ring_conv_kernels(self.model, lambda: self.forward_tensors(*example), self.device)
 
     def _cast(self, dtype: torch.dtype, channels_last: bool) -> None:
         """Weights to ``dtype`` and, with ``channels_last``, 4-D weights to NHWC; the geometry buffers
@@ -273,6 +300,7 @@ def optimize(
     compile: bool = False,
     copy_outputs: bool = True,
     time_ring_convs: bool = True,
+    compile_cache: bool = True,
 ) -> InferenceEngine:
     """Build an :class:`InferenceEngine` for ``model`` on the model's device; ``model`` is untouched.
 
@@ -294,6 +322,10 @@ def optimize(
             reference (cuDNN) for every ring-conv shape of the model and keep the faster per shape
             (:func:`polarbev.inference.ring_conv_choice.choose_ring_conv_kernels`; a second or so;
             the rows are in ``engine.ring_conv_choices``). Off: every ring conv runs the kernel.
+        compile_cache: with ``compile``, save the compile artefacts and ring-conv choices under the
+            cache root and reuse an earlier process's (:mod:`polarbev.inference.compile_cache`): a
+            second process builds the same engine in seconds instead of a minute. The log says
+            whether it compiles from scratch or reuses, and how long the build took.
 
     The engine equals the eager model within the rounding of ``dtype``: in float32, logits within
     about 1e-4 of the eager model's (tested on CPU and GPU).
@@ -308,4 +340,5 @@ def optimize(
         compile=compile,
         copy_outputs=copy_outputs,
         time_ring_convs=time_ring_convs,
+        compile_cache=compile_cache,
     )

@@ -2,11 +2,13 @@
 
 Registered once, as ``torch.ops.polarbev.depth_splat`` with one autograd formula (whose backward is
 the op ``polarbev::depth_splat_backward``, returning the gradients of the depth and the features)
-and one fake implementation, for eager mode, ``torch.compile``, ``torch.export`` and
-``torch.library.opcheck`` alike. The implementation runs the Triton kernels where they can take the
-tensors and the reference otherwise; every path checks its arguments with
+and one fake implementation (the forward registered by :func:`polarbev.ops.registration.forward_op`,
+so that compilers build its Triton kernels into their output), for eager mode, ``torch.compile``,
+``torch.export`` and ``torch.library.opcheck`` alike. The implementation runs the Triton kernels
+where they can take the tensors and the reference otherwise; every path checks its arguments with
 :func:`polarbev.reference.depth_splat.check_depth_splat_inputs`. The interval index
-(:func:`polarbev.reference.depth_splat.splat_intervals`) is plain torch ops and serves both backends.
+(:func:`polarbev.reference.depth_splat.splat_intervals`) is plain torch ops and serves both
+backends.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import torch
 from torch import Tensor
 
 from polarbev import runtime
+from polarbev.ops.registration import forward_op
 from polarbev.reference.checks import expect_size_pair
 from polarbev.reference.depth_splat import (
     SplatIntervals,
@@ -54,7 +57,7 @@ def depth_splat(
     return reference_depth_splat(depth, features, point_cells, intervals, grid_shape)
 
 
-@torch.library.custom_op("polarbev::depth_splat", mutates_args=())
+@forward_op("polarbev::depth_splat")
 def _depth_splat_op(
     depth: Tensor, features: Tensor, point_cells: Tensor, order: Tensor, cell_starts: Tensor, grid_shape: Sequence[int]
 ) -> Tensor:

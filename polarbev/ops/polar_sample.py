@@ -1,11 +1,13 @@
 """``polar_sample``: multi-view projection, bilinear sampling, visibility mask and camera sum.
 
-The op is registered once, as ``torch.ops.polarbev.polar_sample`` with one autograd formula
-(whose backward is the op ``polarbev::polar_sample_backward``) and one fake implementation;
-eager mode, ``torch.compile``, ``torch.export`` and ``torch.library.opcheck`` all go through that
-registration. Its implementation runs the Triton kernels where they can take the tensors
-(:func:`polarbev.runtime.kernels_run_on`) and the pure-torch reference otherwise. Every path
-checks its arguments with :func:`polarbev.reference.polar_sample.check_polar_sample_inputs`.
+The op is registered once, as ``torch.ops.polarbev.polar_sample`` with one autograd formula (whose
+backward is the op ``polarbev::polar_sample_backward``) and one fake implementation (the forward
+registered by :func:`polarbev.ops.registration.forward_op`, so that compilers build its Triton
+kernels into their output); eager mode, ``torch.compile``, ``torch.export`` and
+``torch.library.opcheck`` all go through that registration. Its implementation runs the Triton
+kernels where they can take the tensors (:func:`polarbev.runtime.kernels_run_on`) and the pure-torch
+reference otherwise. Every path checks its arguments with
+:func:`polarbev.reference.polar_sample.check_polar_sample_inputs`.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import torch
 from torch import Tensor
 
 from polarbev import runtime
+from polarbev.ops.registration import forward_op
 from polarbev.reference.polar_sample import MIN_DEPTH, Inputs, check_polar_sample_inputs
 from polarbev.reference.polar_sample import polar_sample as reference_polar_sample
 
@@ -45,7 +48,7 @@ def polar_sample(
     return reference_polar_sample(features, lidar2img, cells, heights, camera_weights, image_size=image_size)
 
 
-@torch.library.custom_op("polarbev::polar_sample", mutates_args=())
+@forward_op("polarbev::polar_sample")
 def _polar_sample_op(
     features: Tensor, lidar2img: Tensor, cells: Tensor, heights: Tensor, camera_weights: Tensor | None,
     image_size: Sequence[int],

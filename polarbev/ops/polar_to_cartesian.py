@@ -1,10 +1,11 @@
 """``polar_to_cartesian``: bilinear resampling of a polar map onto the Cartesian grid, wrapping in angle.
 
 Registered once, as ``torch.ops.polarbev.polar_to_cartesian`` with one autograd formula (whose
-backward is the op ``polarbev::polar_to_cartesian_backward``) and one fake implementation, for
-eager mode, ``torch.compile``, ``torch.export`` and ``torch.library.opcheck`` alike. The
-implementation runs the Triton kernels where they can take the tensors and the reference
-otherwise; every path checks its arguments with
+backward is the op ``polarbev::polar_to_cartesian_backward``) and one fake implementation (the
+forward registered by :func:`polarbev.ops.registration.forward_op`, so that compilers build its
+Triton kernels into their output), for eager mode, ``torch.compile``, ``torch.export`` and
+``torch.library.opcheck`` alike. The implementation runs the Triton kernels where they can take the
+tensors and the reference otherwise; every path checks its arguments with
 :func:`polarbev.reference.polar_to_cartesian.check_polar_to_cartesian_inputs`.
 """
 
@@ -17,6 +18,7 @@ from types import ModuleType
 import torch
 
 from polarbev import runtime
+from polarbev.ops.registration import forward_op
 from polarbev.reference.polar_to_cartesian import check_polar_to_cartesian_inputs
 from polarbev.reference.polar_to_cartesian import polar_to_cartesian as reference_polar_to_cartesian
 
@@ -41,7 +43,7 @@ def polar_to_cartesian(polar: torch.Tensor, sample_indices: torch.Tensor) -> tor
     return reference_polar_to_cartesian(polar, sample_indices)
 
 
-@torch.library.custom_op("polarbev::polar_to_cartesian", mutates_args=())
+@forward_op("polarbev::polar_to_cartesian")
 def _polar_to_cartesian_op(polar: torch.Tensor, sample_indices: torch.Tensor) -> torch.Tensor:
     check_polar_to_cartesian_inputs(polar, sample_indices)
     if runtime.kernels_run_on(polar):

@@ -1,11 +1,13 @@
 """``ring_conv2d``: convolution wrapping the angular axis, with a fused bias / residual / ReLU epilogue.
 
 Registered once, as ``torch.ops.polarbev.ring_conv2d`` with one autograd formula and one fake
-implementation, for eager mode, ``torch.compile``, ``torch.export`` and ``torch.library.opcheck``
-alike. The forward runs the Triton implicit-GEMM kernel where it can take the tensors and the
-reference otherwise; the backward is :func:`polarbev.reference.ring_conv2d.ring_conv2d_backward`
-(cuDNN's gradient convolutions on the wrapped input), plain torch ops that every mode can trace.
-Every path checks its arguments with :func:`polarbev.reference.ring_conv2d.check_ring_conv2d_inputs`.
+implementation (the forward registered by :func:`polarbev.ops.registration.forward_op`, so that
+compilers build its Triton kernels into their output), for eager mode, ``torch.compile``,
+``torch.export`` and ``torch.library.opcheck`` alike. The forward runs the Triton implicit-GEMM
+kernel where it can take the tensors and the reference otherwise; the backward is
+:func:`polarbev.reference.ring_conv2d.ring_conv2d_backward` (cuDNN's gradient convolutions on the
+wrapped input), plain torch ops that every mode can trace. Every path checks its arguments with
+:func:`polarbev.reference.ring_conv2d.check_ring_conv2d_inputs`.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from types import ModuleType
 import torch
 
 from polarbev import runtime
+from polarbev.ops.registration import forward_op
 from polarbev.reference.ring_conv2d import check_ring_conv2d_inputs, ring_conv2d_backward
 from polarbev.reference.ring_conv2d import ring_conv2d as reference_ring_conv2d
 
@@ -86,7 +89,7 @@ def ring_conv2d(
     return reference_ring_conv2d(x, weight, bias, stride=stride, residual=residual, relu=relu, circular=circular)
 
 
-@torch.library.custom_op("polarbev::ring_conv2d", mutates_args=())
+@forward_op("polarbev::ring_conv2d")
 def _ring_conv2d_op(
     x: torch.Tensor,
     weight: torch.Tensor,
