@@ -57,6 +57,9 @@ def _project(m_ptr, x, y, z, img_h, img_w, sx, sy, MIN_DEPTH: tl.constexpr):
     Returns the visibility mask, the feature coordinates (fx, fy) (-2 where invisible) and their
     derivatives d fx / d z, d fy / d z (pixels of the feature map per metre).
     """
+    # inductor passes Python floats to the kernels it compiles as float64 scalars: keep the maths float32
+    img_h, img_w = tl.cast(img_h, tl.float32), tl.cast(img_w, tl.float32)
+    sx, sy = tl.cast(sx, tl.float32), tl.cast(sy, tl.float32)
     ud = tl.load(m_ptr + 0).to(tl.float32) * x + tl.load(m_ptr + 1).to(tl.float32) * y
     ud += tl.load(m_ptr + 2).to(tl.float32) * z + tl.load(m_ptr + 3).to(tl.float32)
     vd = tl.load(m_ptr + 4).to(tl.float32) * x + tl.load(m_ptr + 5).to(tl.float32) * y

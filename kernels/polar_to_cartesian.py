@@ -38,6 +38,7 @@ def _polar_taps(idx_ptr, offs_s, smask, A, R, r_top):
 
     ``r_top`` = max(R - 2, 0) is the largest lower radial tap (a float, so no specialisation bites).
     """
+    r_top = tl.cast(r_top, tl.float32)  # inductor passes Python floats to the kernels it compiles as float64 scalars
     angular = tl.load(idx_ptr + 2 * offs_s, mask=smask, other=0.0)
     radial = tl.load(idx_ptr + 2 * offs_s + 1, mask=smask, other=0.0)
     finite = ((angular - angular) == 0) & ((radial - radial) == 0)  # false for NaN and for +-inf

@@ -23,6 +23,7 @@ SUITES: dict[str, str] = {
     "view-transforms": "polarbev.benchmark.view_transforms",
     "training": "polarbev.benchmark.training",
     "data": "polarbev.benchmark.data",
+    "deployment": "polarbev.benchmark.deployment",
 }
 """Suite name -> the module whose ``cases(quick: bool) -> list[BenchCase]`` builds it (imported
 only when the suite runs)."""

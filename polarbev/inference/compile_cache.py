@@ -86,7 +86,7 @@ class CompileCache:
         text = json.dumps(described, sort_keys=True, default=str)
         key = hashlib.sha256(text.encode()).hexdigest()[:16]
         root = folder or runtime.cache_dir() / FOLDER
-        self.described = described
+        self.described = json.loads(text)  # as the manifest will hold it
         self.artefacts = root / f"{key}.bin"
         self.manifest = root / f"{key}.json"
 

@@ -1,0 +1,187 @@
+"""The deployment suite: what a restart costs and what the AOTInductor package runs at.
+
+- **Restart** (``ms`` = seconds from a new Python process's start to its first output, ``torch``
+  import included; one process per variant): ``optimize(compile=True)`` with an empty compile cache,
+  the same in a second process that finds the first one's cache
+  (:mod:`polarbev.inference.compile_cache`; each process gets its own empty
+  ``TORCHINDUCTOR_CACHE_DIR``, so only that cache can serve it), and the AOTInductor package loaded
+  by :func:`polarbev.inference.load_package` in a process that imports no model code.
+- **Frame rate**: the compiled float16 engine and the float16 package, both fed uint8 frames from
+  pinned host memory (upload, normalisation and output copy timed), with the package's agreement
+  with the eager float32 model.
+
+The package is built once per source hash under the cache root (minutes; untimed).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from polarbev.benchmark import end_to_end
+from polarbev.benchmark.registry import BenchCase, Context, Measured, Variant
+from polarbev.benchmark.timing import Timing, latency
+from polarbev.inference import agreement, load_package, package_engine
+from polarbev.sources import source_hash
+
+SUITE = "deployment"
+
+CASE = end_to_end.Case("fast_224x480", 2, 1)
+"""The deployed configuration: 224x480, T = 2, batch 1."""
+
+COMPILED = "engine fp16 compiled" + end_to_end.HOST_FRAMES
+PACKAGE = "AOTInductor package fp16" + end_to_end.HOST_FRAMES
+COLD = "optimize(compile=True), empty compile cache"
+WARM = "optimize(compile=True), second process"
+FRESH = "AOTInductor package, fresh process"
+RESTART_METHOD = "process start to first output"
+
+COMPILE_PROCESS = """
+import json, sys, time
+import torch
+from polarbev.benchmark import end_to_end
+from polarbev.inference import optimize
+case = end_to_end.Case("{preset}", {iterations}, {batch})
+model = end_to_end.random_model(case, torch.device("cuda"))
+images, lidar2img = end_to_end.host_frames(case.config, case.batch, pin=True, count=1)[0]
+engine = optimize(model, images, lidar2img, dtype=torch.float16, compile=True)
+engine(images, lidar2img)
+torch.cuda.synchronize()
+print(json.dumps({{"ready": time.time()}}))
+"""
+"""A process that builds the compiled engine and runs it once (``{preset}``, ``{iterations}``, ``{batch}``)."""
+
+PACKAGE_PROCESS = """
+import json, sys, time
+import torch
+from polarbev.inference import load_package
+engine = load_package(sys.argv[1])
+images = torch.zeros(engine.spec.images, dtype=torch.uint8).pin_memory()
+lidar2img = torch.eye(4).expand(engine.spec.lidar2img).contiguous().pin_memory()
+engine(images, lidar2img)
+torch.cuda.synchronize()
+ready = time.time()
+print(json.dumps({"ready": ready, "modules": sorted(name for name in sys.modules if name.startswith("polarbev"))}))
+"""
+"""A process that loads a package and runs it once (argv[1]: the package)."""
+
+
+@dataclass(frozen=True)
+class Workspace:
+    """Where a run's processes keep their caches, and the package."""
+
+    root: Path
+    package: Path
+
+
+def workspace(context: Context) -> Workspace:
+    """A fresh folder for this run's compile caches, and the package of the current sources
+    (built now if the cache root has none)."""
+    root = context.cache_root / "deployment" / f"run-{os.getpid()}-{time.time_ns()}"
+    root.mkdir(parents=True)
+    package = context.cache_root / "deployment" / f"{CASE.preset}-T{CASE.iterations}-B{CASE.batch}-{source_hash()}.pt2"
+    if not package.is_file():
+        model = end_to_end.random_model(CASE, context.device)
+        images, lidar2img = end_to_end.host_frames(CASE.config, CASE.batch, pin=False, count=1)[0]
+        package_engine(model, images, lidar2img, package, dtype=torch.float16)
+    return Workspace(root, package)
+
+
+def process_seconds(code: str, arguments: list[str], environment: dict[str, str]) -> tuple[float, dict]:
+    """Seconds from starting ``python -c code arguments`` to the ``ready`` time it prints, and its JSON line."""
+    started = time.time()
+    result = subprocess.run(
+        [sys.executable, "-c", code, *arguments],
+        env={**os.environ, **environment},
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    if result.returncode != 0:
+        raise RuntimeError(f"the timed process failed: {result.stderr[-2000:]}")
+    report = json.loads(result.stdout.strip().splitlines()[-1])
+    return report["ready"] - started, report
+
+
+def restart_variant(name: str, compile_cache: str | None, inductor_cache: str) -> Variant:
+    """A process building the compiled engine with the compile cache folder ``compile_cache``
+    (relative to the workspace) and its own inductor cache; ``compile_cache`` None: the package."""
+
+    def measure(context: Context, shared: Workspace) -> Measured:
+        environment = {"TORCHINDUCTOR_CACHE_DIR": str(shared.root / inductor_cache)}
+        if compile_cache is None:
+            seconds, report = process_seconds(PACKAGE_PROCESS, [str(shared.package)], environment)
+            facts = {"polarbev_modules": report["modules"]}
+        else:
+            environment["POLARBEV_CACHE"] = str(shared.root / compile_cache)
+            code = COMPILE_PROCESS.format(preset=CASE.preset, iterations=CASE.iterations, batch=CASE.batch)
+            seconds, _ = process_seconds(code, [], environment)
+            facts = {}
+        return Measured(Timing(seconds * 1e3, seconds * 1e3, 1, RESTART_METHOD), facts)
+
+    return Variant(name, measure)
+
+
+def restart_case() -> BenchCase:
+    """Cold compile, warm compile (a second process on the first one's cache) and the package."""
+    return BenchCase(
+        SUITE,
+        f"{CASE.label} restart",
+        (
+            restart_variant(COLD, "first", "inductor-first"),
+            restart_variant(WARM, "first", "inductor-second"),
+            restart_variant(FRESH, None, "inductor-package"),
+        ),
+        unit="starts/s",
+        baselines=(COLD,),
+        headline=FRESH,
+        setup=workspace,
+    )
+
+
+@dataclass(frozen=True)
+class FrameRateShared:
+    """The random model with its frames and eager outputs, and the package."""
+
+    prepared: end_to_end.Prepared
+    package: Path
+
+
+def prepare_frame_rate(context: Context) -> FrameRateShared:
+    return FrameRateShared(end_to_end.prepare_random(CASE, context.device), workspace(context).package)
+
+
+def measure_compiled(context: Context, shared: FrameRateShared) -> Measured:
+    return end_to_end.engine_variant("engine fp16 compiled", from_host_frames=True).measure(context, shared.prepared)
+
+
+def measure_package(context: Context, shared: FrameRateShared) -> Measured:
+    engine = load_package(shared.package)
+    frames = shared.prepared.frames
+    facts = agreement(shared.prepared.expected, engine(*frames[0]))
+    return Measured(latency(lambda index: engine(*frames[index % len(frames)]), context.device), facts)
+
+
+def frame_rate_case() -> BenchCase:
+    """The compiled engine against the package, both from uint8 pinned host frames."""
+    return BenchCase(
+        SUITE,
+        f"{CASE.label} package",
+        (Variant(COMPILED, measure_compiled), Variant(PACKAGE, measure_package)),
+        unit="FPS",
+        baselines=(COMPILED,),
+        headline=PACKAGE,
+        setup=prepare_frame_rate,
+    )
+
+
+def cases(quick: bool) -> list[BenchCase]:
+    """The suite's cases (both run under ``--quick``). Building them builds nothing."""
+    return [restart_case(), frame_rate_case()]
