@@ -48,13 +48,15 @@ import json, sys, time
 import torch
 from polarbev.benchmark import end_to_end
 from polarbev.inference import optimize
+imported = time.time()
 case = end_to_end.Case("{preset}", {iterations}, {batch})
 model = end_to_end.random_model(case, torch.device("cuda"))
 images, lidar2img = end_to_end.host_frames(case.config, case.batch, pin=True, count=1)[0]
+built = time.time()
 engine = optimize(model, images, lidar2img, dtype=torch.float16, compile=True)
 engine(images, lidar2img)
 torch.cuda.synchronize()
-print(json.dumps({{"ready": time.time()}}))
+print(json.dumps({{"ready": time.time(), "imported": imported, "built": built}}))
 """
 """A process that builds the compiled engine and runs it once (``{preset}``, ``{iterations}``, ``{batch}``)."""
 
@@ -122,8 +124,8 @@ def restart_variant(name: str, compile_cache: str | None, inductor_cache: str) -
         else:
             environment["POLARBEV_CACHE"] = str(shared.root / compile_cache)
             code = COMPILE_PROCESS.format(preset=CASE.preset, iterations=CASE.iterations, batch=CASE.batch)
-            seconds, _ = process_seconds(code, [], environment)
-            facts = {}
+            seconds, report = process_seconds(code, [], environment)
+            facts = {"optimize_s": report["ready"] - report["built"], "model_s": report["built"] - report["imported"]}
         return Measured(Timing(seconds * 1e3, seconds * 1e3, 1, RESTART_METHOD), facts)
 
     return Variant(name, measure)

@@ -10,10 +10,12 @@ cache); :func:`package_engine` compiles it ahead of time into an AOTInductor pac
 import importlib
 from typing import Any
 
+# the function shadows its module's name here, so it is bound at import (the module needs only torch)
+from polarbev.inference.agreement import agreement as agreement
+
 _HOMES = {
     "InferenceEngine": "polarbev.inference.engine",
     "optimize": "polarbev.inference.engine",
-    "agreement": "polarbev.inference.agreement",
     "fold_batchnorms": "polarbev.inference.folding",
     "package_engine": "polarbev.inference.aoti_package",
     "PackagedEngine": "polarbev.inference.aoti_runner",
@@ -22,7 +24,7 @@ _HOMES = {
 }
 """Public name -> the module defining it."""
 
-__all__ = sorted(_HOMES)
+__all__ = sorted([*_HOMES, "agreement"])
 
 
 def __getattr__(name: str) -> Any:

@@ -138,8 +138,12 @@ class PackagedEngine:
                 torch.zeros(self.spec.images, dtype=torch.uint8, device=self.device),
                 torch.eye(4, device=self.device).expand(self.spec.lidar2img).contiguous(),
             )
-            with torch.inference_mode():
-                self._graph = CapturedCall(self.run_tensors, example)
+            try:
+                with torch.inference_mode():
+                    self._graph = CapturedCall(self.run_tensors, example, capture_error_mode="relaxed")
+            except RuntimeError as error:  # this PyTorch's AOTInductor runtime may not be capturable
+                LOGGER.warning("%s: no CUDA graph, the package runs launch by launch (%s)", self.path, error)
+                self.cuda_graph = False
 
     def run_tensors(self, images: torch.Tensor, lidar2img: torch.Tensor) -> Outputs:
         """The package's forward on checked tensors already on its device (what the graph holds)."""

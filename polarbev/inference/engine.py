@@ -23,6 +23,7 @@ from polarbev.model import PolarBEV
 from polarbev.model.finite import check_finite_weights
 from polarbev.model.ring_layers import RingConv2d, fuse_epilogues
 from polarbev.model.validation import check_runner_inputs, model_spec
+from polarbev.runtime import set_backend
 
 LOGGER = logging.getLogger(__name__)
 
@@ -266,7 +267,9 @@ def rewrite(model: PolarBEV, images: torch.Tensor, lidar2img: torch.Tensor) -> t
     :data:`FOLD_TOLERANCE` (``RuntimeError`` otherwise).
     """
     rewritten = copy.deepcopy(model).to(images.dtype).eval().requires_grad_(False)
-    with torch.no_grad(), full_float32():  # not inference mode: folded weights must stay ordinary tensors
+    # not inference mode: folded weights must stay ordinary tensors; the reference ops: the check needs
+    # no kernel, and the kernels would autotune for float32 shapes the engine never runs
+    with torch.no_grad(), full_float32(), set_backend("reference"):
         expected = rewritten(images, lidar2img)["segmentation"]
         pairs = fold_batchnorms(rewritten, lambda: rewritten(images, lidar2img))
         fused = fuse_epilogues(rewritten)

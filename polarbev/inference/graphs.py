@@ -18,10 +18,17 @@ class CapturedCall:
     Calling it copies the arguments into the graph's static input buffers (any device and dtype
     that ``Tensor.copy_`` converts from), replays the graph and returns its static outputs: the
     same tensors every call, overwritten by the next call. ``function`` must return a tuple of
-    tensors and must not synchronise with the host.
+    tensors and must not synchronise with the host. ``capture_error_mode`` is
+    ``torch.cuda.graph``'s: ``"relaxed"`` lets the function query CUDA events while it is captured
+    (an AOTInductor model checks that its previous run has finished).
     """
 
-    def __init__(self, function: Callable[..., tuple[torch.Tensor, ...]], example_inputs: tuple[torch.Tensor, ...]):
+    def __init__(
+        self,
+        function: Callable[..., tuple[torch.Tensor, ...]],
+        example_inputs: tuple[torch.Tensor, ...],
+        capture_error_mode: str = "global",
+    ):
         self.inputs = tuple(tensor.clone() for tensor in example_inputs)
         side = torch.cuda.Stream(self.inputs[0].device)
         side.wait_stream(torch.cuda.current_stream())
@@ -30,7 +37,7 @@ class CapturedCall:
                 function(*self.inputs)
         torch.cuda.current_stream().wait_stream(side)
         self.graph = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(self.graph):
+        with torch.cuda.graph(self.graph, capture_error_mode=capture_error_mode):
             self.outputs = function(*self.inputs)
 
     def __call__(self, *inputs: torch.Tensor) -> tuple[torch.Tensor, ...]:
