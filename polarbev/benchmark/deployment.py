@@ -1,11 +1,11 @@
 """The deployment suite: what a restart costs and what the AOTInductor package runs at.
 
 - **Restart** (``ms`` = seconds from a new Python process's start to its first output, ``torch``
-  import included; one process per variant): ``optimize(compile=True)`` with an empty compile cache,
-  the same in a second process that finds the first one's cache
-  (:mod:`polarbev.inference.compile_cache`; each process gets its own empty
-  ``TORCHINDUCTOR_CACHE_DIR``, so only that cache can serve it), and the AOTInductor package loaded
-  by :func:`polarbev.inference.load_package` in a process that imports no model code.
+  import included; one process per variant): the AOTInductor package loaded by
+  :func:`polarbev.inference.load_package` in a process that imports no model code;
+  ``optimize(compile=True)`` in a second process that finds the compile cache the first compile
+  left (:mod:`polarbev.inference.compile_cache`); and the same with empty caches (cold start). Each
+  process gets its own empty ``TORCHINDUCTOR_CACHE_DIR``, so only polarbev's cache can serve it.
 - **Frame rate**: the compiled float16 engine and the float16 package, both fed uint8 frames from
   pinned host memory (upload, normalisation and output copy timed), with the package's agreement
   with the eager float32 model.
@@ -20,11 +20,13 @@ import os
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
+from polarbev import runtime
 from polarbev.benchmark import end_to_end
 from polarbev.benchmark.registry import BenchCase, Context, Measured, Variant
 from polarbev.benchmark.timing import Timing, latency
@@ -46,6 +48,7 @@ RESTART_METHOD = "process start to first output"
 COMPILE_PROCESS = """
 import json, sys, time
 import torch
+from polarbev import runtime
 from polarbev.benchmark import end_to_end
 from polarbev.inference import optimize
 imported = time.time()
@@ -112,9 +115,9 @@ def process_seconds(code: str, arguments: list[str], environment: dict[str, str]
     return report["ready"] - started, report
 
 
-def restart_variant(name: str, compile_cache: str | None, inductor_cache: str) -> Variant:
-    """A process building the compiled engine with the compile cache folder ``compile_cache``
-    (relative to the workspace) and its own inductor cache; ``compile_cache`` None: the package."""
+def restart_variant(name: str, compile_cache: Callable[[Workspace], Path] | None, inductor_cache: str) -> Variant:
+    """A process building the compiled engine with the cache root ``compile_cache(workspace)`` and its
+    own empty inductor cache; ``compile_cache`` None: a process loading the package."""
 
     def measure(context: Context, shared: Workspace) -> Measured:
         environment = {"TORCHINDUCTOR_CACHE_DIR": str(shared.root / inductor_cache)}
@@ -122,7 +125,7 @@ def restart_variant(name: str, compile_cache: str | None, inductor_cache: str) -
             seconds, report = process_seconds(PACKAGE_PROCESS, [str(shared.package)], environment)
             facts = {"polarbev_modules": report["modules"]}
         else:
-            environment["POLARBEV_CACHE"] = str(shared.root / compile_cache)
+            environment["POLARBEV_CACHE"] = str(compile_cache(shared))
             code = COMPILE_PROCESS.format(preset=CASE.preset, iterations=CASE.iterations, batch=CASE.batch)
             seconds, report = process_seconds(code, [], environment)
             facts = {"optimize_s": report["ready"] - report["built"], "model_s": report["built"] - report["imported"]}
@@ -132,18 +135,28 @@ def restart_variant(name: str, compile_cache: str | None, inductor_cache: str) -
 
 
 def restart_case() -> BenchCase:
-    """Cold compile, warm compile (a second process on the first one's cache) and the package."""
+    """The package in a fresh process, and the compiled engine in a second process: one that finds
+    the cache this run's first compile of the engine left (the frame-rate case's, in this process)."""
     return BenchCase(
         SUITE,
         f"{CASE.label} restart",
         (
-            restart_variant(COLD, "first", "inductor-first"),
-            restart_variant(WARM, "first", "inductor-second"),
             restart_variant(FRESH, None, "inductor-package"),
+            restart_variant(WARM, lambda shared: runtime.cache_dir(), "inductor-second"),
         ),
         unit="starts/s",
-        baselines=(COLD,),
         headline=FRESH,
+        setup=workspace,
+    )
+
+
+def cold_case() -> BenchCase:
+    """The compiled engine in a process with empty caches (the restart without this package's cache)."""
+    return BenchCase(
+        SUITE,
+        f"{CASE.label} cold start",
+        (restart_variant(COLD, lambda shared: shared.root / "empty", "inductor-cold"),),
+        unit="starts/s",
         setup=workspace,
     )
 
@@ -185,5 +198,7 @@ def frame_rate_case() -> BenchCase:
 
 
 def cases(quick: bool) -> list[BenchCase]:
-    """The suite's cases (both run under ``--quick``). Building them builds nothing."""
-    return [restart_case(), frame_rate_case()]
+    """The suite's cases (all run under ``--quick``), in the order they must run: the frame-rate case
+    builds the package and compiles the engine, which the restart case's processes then find.
+    Building them builds nothing."""
+    return [frame_rate_case(), restart_case(), cold_case()]
