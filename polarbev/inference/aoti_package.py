@@ -11,6 +11,7 @@ the PyTorch version that built it (:mod:`polarbev.inference.aoti_runner`).
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import time
@@ -98,7 +99,7 @@ def package_engine(
         dtype=str(dtype).removeprefix("torch."),
         device=device.type,
         head_channels={name: (span.start, span.stop) for name, span in HEAD_CHANNELS.items()},
-        config=model.config.to_dict(),
+        config=json.loads(json.dumps(model.config.to_dict())),  # as the package's metadata holds it
         torch=torch.__version__,
     )
     options = {"aot_inductor.metadata": {SPEC_KEY: spec.to_json()}, "max_autotune": max_autotune}
