@@ -135,14 +135,20 @@ def readme_rows(rows: Iterable[Row]) -> list[Row]:
 
 
 def readme_block(rows: Iterable[Row]) -> str:
-    """The README's generated lines, the markers included: one environment line and the headline table."""
+    """The README's generated lines, the markers included: one environment line per run the headline
+    rows come from (with its suites), then the headline table."""
     headline = readme_rows(rows)
     lines = [README_BEGIN]
     if not headline:
         lines.append("No benchmark results stored yet: see `docs/benchmarks.md`.")
     else:
+        runs: dict[str, tuple[dict[str, Any], list[str]]] = {}
+        for row in headline:  # one line per run: the suites may come from runs of different commits
+            _, suites = runs.setdefault(row["run"]["run_id"], (row["run"], []))
+            if row["suite"] not in suites:
+                suites.append(row["suite"])
+        lines += [f"Measured on {environment_line(run)} ({', '.join(suites)})." for run, suites in runs.values()]
         lines += [
-            f"Measured on {environment_line(headline[0]['run'])}.",
             "",
             _table_line(["suite", "case", "variant (what the model runs)", "rate", "speed-up"]),
             "|---|---|---|---:|---|",
