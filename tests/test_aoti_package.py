@@ -79,7 +79,6 @@ def test_a_fresh_process_runs_the_package_without_the_model_code(built, tmp_path
 
 def wrong_inputs(pixels, lidar2img):
     """(images, lidar2img, error type, start of the message) the package must refuse."""
-    batch, cameras, _, height, width = pixels.shape
     nan = lidar2img.clone()
     nan[0, 1, 2, 3] = float("nan")
     return [
@@ -96,7 +95,7 @@ def wrong_inputs(pixels, lidar2img):
 
 
 def test_inputs_the_package_cannot_take_are_refused_before_it_runs(built):
-    path, spec, pixels, lidar2img, _ = built
+    path, _, pixels, lidar2img, _ = built
     engine = load_package(path)
     for images, calibration, error, message in wrong_inputs(pixels, lidar2img):
         with pytest.raises(error, match="^" + message.replace("(", r"\(")):
@@ -106,7 +105,7 @@ def test_inputs_the_package_cannot_take_are_refused_before_it_runs(built):
 
 
 def test_files_that_are_not_packages_are_refused_clearly(built, tmp_path):
-    path, spec, *_ = built
+    path, *_ = built
     with pytest.raises(MissingInputError, match="no AOTInductor package at"):
         load_package(tmp_path / "missing.pt2")
     truncated = tmp_path / "truncated.pt2"
@@ -126,16 +125,16 @@ def test_a_spec_of_another_format_or_unreadable_is_refused(built, tmp_path):
     fields = json.loads(spec.to_json())
     with pytest.raises(InputValueError, match=f"package format 99, this polarbev reads format {FORMAT}"):
         PackageSpec.from_json(json.dumps({**fields, "format": 99}), tmp_path)
-    with pytest.raises(InputValueError, match="unreadable polarbev.spec metadata"):
+    with pytest.raises(InputValueError, match=r"unreadable polarbev\.spec metadata"):
         PackageSpec.from_json(json.dumps({k: v for k, v in fields.items() if k != "images"}), tmp_path)
-    with pytest.raises(InputValueError, match="unreadable polarbev.spec metadata"):
+    with pytest.raises(InputValueError, match=r"unreadable polarbev\.spec metadata"):
         PackageSpec.from_json("{not json", tmp_path)
 
 
 def test_a_package_name_must_end_in_pt2_and_a_failed_build_writes_nothing(built, tmp_path, monkeypatch):
-    path, _, pixels, lidar2img, _ = built
+    _, _, pixels, lidar2img, _ = built
     model = PolarBEV(preset("tiny")).eval()
-    with pytest.raises(InputValueError, match="must end in .pt2"):
+    with pytest.raises(InputValueError, match=r"must end in \.pt2"):
         package_engine(model, pixels, lidar2img, tmp_path / "engine.onnx")
 
     def failing_build(program, package_path, inductor_configs):
