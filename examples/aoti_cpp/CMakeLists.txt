@@ -1,0 +1,6 @@
+cmake_minimum_required(VERSION 3.18)
+project(polarbev_aoti_example CXX)
+find_package(Torch REQUIRED)
+add_executable(run_engine main.cpp)
+target_link_libraries(run_engine "${TORCH_LIBRARIES}")
+set_property(TARGET run_engine PROPERTY CXX_STANDARD 17)
