@@ -21,7 +21,7 @@ python -c "import torch, triton; print('torch', torch.__version__, 'cuda', torch
 if [ "${TESTS:-1}" = 1 ]; then
   # shellcheck disable=SC2086
   timeout "${TEST_TIMEOUT:-300}" python -m pytest -q -m gpu -p no:cacheprovider ${GPU_TEST_ARGS:-} \
-    ${GPU_TESTS:-tests/test_kernels_gpu.py tests/test_tolerance.py tests/test_inference.py tests/test_depth_splat.py} \
+    ${GPU_TESTS:-tests/test_kernels_gpu.py tests/test_tolerance.py tests/test_inference.py tests/test_depth_splat.py tests/test_deployment_gpu.py} \
     2>&1 | tee "$OUT/gpu_tests.log" | tail -8
 fi
 : "${COMMIT:?COMMIT=<sha> names the code the rows come from}"
