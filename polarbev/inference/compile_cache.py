@@ -10,8 +10,10 @@ different graph, and a cold compile).
 The key digests everything the compiled code depends on: polarbev's sources
 (:func:`polarbev.sources.source_hash`), the torch and Triton versions, the GPU, the model's
 configuration, the input shape, the dtype and the memory format. The same source hash tags every
-compile of the engine (``torch.compiler.config.cache_key_tag``), so that PyTorch's own on-disk caches
-never serve a compile of older kernels either. A missing, partial or unreadable cache is logged and
+compile of polarbev's (the engine's and the training step's, ``torch.compiler.config.cache_key_tag``):
+the fused forwards are ``triton_op`` registrations whose kernels PyTorch's own on-disk cache keys
+cannot see (the kernels are imported on first use), so without the tag those caches could serve a
+compile of older kernels. A missing, partial or unreadable cache is logged and
 the engine compiles from scratch; the cache never changes what the engine computes.
 """
 

@@ -17,6 +17,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from polarbev.inference.compile_cache import tagged
 from polarbev.training.config import TrainConfig
 from polarbev.training.evaluation import autocast, move_batch
 from polarbev.training.optim import build_optimizer, build_scheduler
@@ -90,8 +91,9 @@ class TrainingStep:
         if compile:
             backend = compile_backend(self.device)
             # DDP splits the graph at its gradient buckets (so that all-reduces overlap the backward)
-            self.forward = torch.compile(wrapped, backend=backend, fullgraph=not self.distributed)
-            self.loss = torch.compile(criterion, backend=backend, fullgraph=True)
+            # tagged: PyTorch's caches never serve a compile of an older polarbev's kernels
+            self.forward = tagged(torch.compile(wrapped, backend=backend, fullgraph=not self.distributed))
+            self.loss = tagged(torch.compile(criterion, backend=backend, fullgraph=True))
 
     @classmethod
     def for_run(
