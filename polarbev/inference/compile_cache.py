@@ -130,7 +130,7 @@ class CompileCache:
 def tagged(function: Callable) -> Callable:
     """``function`` run inside :func:`tagged_compiles` (so its compiles, first and later, carry the tag)."""
 
-    def run(*args: torch.Tensor) -> object:
+    def run(*args: object) -> object:
         with tagged_compiles():
             return function(*args)
 
