@@ -162,3 +162,14 @@ def test_the_export_command_writes_a_checked_package_and_no_onnx(tmp_path, capsy
     assert "package vs eager float32: vehicle_iou" in printed and "max_logit_difference" in printed
     assert load_package(target).spec.images == (2, 6, 3, 64, 128)
     assert not list(tmp_path.glob("*.onnx"))
+
+
+def test_the_deployment_bench_times_a_fresh_process_running_the_package(built, tmp_path):
+    from polarbev.benchmark.deployment import FRESH, RESTART_METHOD, Workspace, restart_variant
+    from polarbev.benchmark.registry import Context
+
+    path, *_ = built
+    context = Context(torch.device("cpu"), quick=True, cache_root=tmp_path, workers=1)
+    measured = restart_variant(FRESH, None, "inductor").measure(context, Workspace(tmp_path, path))
+    assert measured.timing.method == RESTART_METHOD and 0 < measured.timing.median_ms < 300_000
+    assert "polarbev.model" not in measured.facts["polarbev_modules"]

@@ -4,8 +4,10 @@
   import included; one process per variant): the AOTInductor package loaded by
   :func:`polarbev.inference.load_package` in a process that imports no model code;
   ``optimize(compile=True)`` in a second process that finds the compile cache the first compile
-  left (:mod:`polarbev.inference.compile_cache`); and the same with empty caches (cold start). Each
-  process gets its own empty ``TORCHINDUCTOR_CACHE_DIR``, so only polarbev's cache can serve it.
+  left (:mod:`polarbev.inference.compile_cache`), once with its own empty ``TORCHINDUCTOR_CACHE_DIR``
+  (only polarbev's cache can serve it: a cache copied to another machine) and once with this
+  process's (PyTorch's own caches warm too: a restart on the same machine); and the same with empty
+  caches (cold start).
 - **Frame rate**: the compiled float16 engine and the float16 package, both fed uint8 frames from
   pinned host memory (upload, normalisation and output copy timed), with the package's agreement
   with the eager float32 model.
@@ -42,6 +44,7 @@ COMPILED = "engine fp16 compiled" + end_to_end.HOST_FRAMES
 PACKAGE = "AOTInductor package fp16" + end_to_end.HOST_FRAMES
 COLD = "optimize(compile=True), empty compile cache"
 WARM = "optimize(compile=True), second process"
+SAME_MACHINE = "optimize(compile=True), second process, torch's caches warm too"
 FRESH = "AOTInductor package, fresh process"
 RESTART_METHOD = "process start to first output"
 
@@ -68,10 +71,13 @@ import json, sys, time
 import torch
 from polarbev.inference import load_package
 engine = load_package(sys.argv[1])
-images = torch.zeros(engine.spec.images, dtype=torch.uint8).pin_memory()
-lidar2img = torch.eye(4).expand(engine.spec.lidar2img).contiguous().pin_memory()
+cuda = engine.device.type == "cuda"
+images = torch.zeros(engine.spec.images, dtype=torch.uint8)
+images = images.pin_memory() if cuda else images
+lidar2img = torch.eye(4).expand(engine.spec.lidar2img).contiguous()
 engine(images, lidar2img)
-torch.cuda.synchronize()
+if cuda:
+    torch.cuda.synchronize()
 ready = time.time()
 print(json.dumps({"ready": ready, "modules": sorted(name for name in sys.modules if name.startswith("polarbev"))}))
 """
@@ -115,12 +121,15 @@ def process_seconds(code: str, arguments: list[str], environment: dict[str, str]
     return report["ready"] - started, report
 
 
-def restart_variant(name: str, compile_cache: Callable[[Workspace], Path] | None, inductor_cache: str) -> Variant:
+def restart_variant(
+    name: str, compile_cache: Callable[[Workspace], Path] | None, inductor_cache: str | None
+) -> Variant:
     """A process building the compiled engine with the cache root ``compile_cache(workspace)`` and its
-    own empty inductor cache; ``compile_cache`` None: a process loading the package."""
+    own empty inductor cache (None: this process's, as a restart on the same machine finds it);
+    ``compile_cache`` None: a process loading the package."""
 
     def measure(context: Context, shared: Workspace) -> Measured:
-        environment = {"TORCHINDUCTOR_CACHE_DIR": str(shared.root / inductor_cache)}
+        environment = {} if inductor_cache is None else {"TORCHINDUCTOR_CACHE_DIR": str(shared.root / inductor_cache)}
         if compile_cache is None:
             seconds, report = process_seconds(PACKAGE_PROCESS, [str(shared.package)], environment)
             facts = {"polarbev_modules": report["modules"]}
@@ -143,6 +152,7 @@ def restart_case() -> BenchCase:
         (
             restart_variant(FRESH, None, "inductor-package"),
             restart_variant(WARM, lambda shared: runtime.cache_dir(), "inductor-second"),
+            restart_variant(SAME_MACHINE, lambda shared: runtime.cache_dir(), None),
         ),
         unit="starts/s",
         headline=FRESH,
