@@ -5,7 +5,7 @@
 | ``POLARBEV_BACKEND`` | ``auto``, ``reference``, ``triton`` | which implementation the fused ops run |
 | ``POLARBEV_DETERMINISTIC`` | ``0``, ``1`` | atomic-free backward passes of the fused kernels |
 | ``POLARBEV_DEBUG`` | ``0``, ``1`` | checks that read tensor values (and so sync the device) on every forward |
-| ``POLARBEV_CACHE`` | ``~/.cache/polarbev`` | cache root: the demo's dataset, the compiled C++ oracle |
+| ``POLARBEV_CACHE`` | ``~/.cache/polarbev`` | cache root: the demo's dataset, the C++ oracle, the compile cache |
 | ``POLARBEV_POISON_OUTPUTS`` | ``0``, ``1`` | kernel outputs start as NaN, so an unwritten element shows (tests) |
 | ``POLARBEV_TEST_SEED`` | unset | the seed of the tests' random inputs, to replay a failure |
 | ``POLARBEV_COMMIT`` | unset | the commit benchmark rows are recorded under where git cannot say it |
@@ -104,9 +104,13 @@ def poison_outputs() -> bool:
     return _flag("POLARBEV_POISON_OUTPUTS")
 
 
+CACHE_VARIABLE = "POLARBEV_CACHE"
+"""The environment variable naming the cache root (for a child process's environment)."""
+
+
 def cache_dir() -> Path:
     """The cache root: ``$POLARBEV_CACHE``, else ``~/.cache/polarbev``."""
-    return Path(os.environ.get("POLARBEV_CACHE", Path.home() / ".cache" / "polarbev")).expanduser()
+    return Path(os.environ.get(CACHE_VARIABLE, Path.home() / ".cache" / "polarbev")).expanduser()
 
 
 def available_cpus() -> int:

@@ -1,13 +1,16 @@
 """The AOTInductor package of the inference engine, built and run on the CPU (the tiny preset).
 
-A package is built once per module (about half a minute: the export, inductor, the C++ build); it
-must reproduce the float32 engine, run in a fresh process that imports no model code, and refuse
-inputs and files it cannot take with errors that say what it expected. The GPU package (float16,
-Triton kernels inside, CUDA graph) is exercised by ``polarbev bench deployment``.
+A package is built once per module by ``polarbev export --aoti`` (about half a minute: the export,
+inductor, the C++ build); it must reproduce the float32 engine, run in a fresh process that imports
+no model code, and refuse inputs and files it cannot take with errors that say what it expected. The
+GPU package (float16, Triton kernels inside, CUDA graph) is exercised by ``polarbev bench
+deployment``.
 """
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import subprocess
 import sys
@@ -22,22 +25,40 @@ from polarbev.export import example_inputs
 from polarbev.inference import PackageSpec, load_package, optimize, package_engine
 from polarbev.inference.aoti_runner import FORMAT
 
+BATCH = 2
+
 
 @pytest.fixture(scope="module")
 def built(tmp_path_factory):
-    """(package path, spec, uint8 frames, lidar2img, the float32 engine's outputs on them)."""
-    torch.manual_seed(0)
-    model = PolarBEV(preset("tiny")).eval()
-    images, lidar2img = example_inputs(model.config, batch=1, seed=3)
-    pixels = ((images * 0.25 + 0.5).clamp(0, 1) * 255).to(torch.uint8)
+    """The package ``polarbev export --aoti`` writes for a fresh tiny model (seeded), and what the
+    command printed: (package path, spec, uint8 frames, lidar2img, the float32 engine's outputs on
+    them, the command's output)."""
+    from polarbev.cli import main
+
     path = tmp_path_factory.mktemp("package") / "engine.pt2"
-    spec = package_engine(model, pixels, lidar2img, path)
+    output = io.StringIO()
+    torch.manual_seed(0)
+    with contextlib.redirect_stdout(output):
+        status = main(["export", "--preset", "tiny", "--aoti", str(path), "--device", "cpu", "--batch", str(BATCH)])
+    assert status == 0, output.getvalue()
+    torch.manual_seed(0)
+    model = PolarBEV(preset("tiny")).eval()  # the command's model: the same seed, the same weights
+    images, lidar2img = example_inputs(model.config, batch=BATCH, seed=1)
+    pixels = ((images * 0.25 + 0.5).clamp(0, 1) * 255).to(torch.uint8)
     expected = optimize(model, pixels, lidar2img)(pixels, lidar2img)
-    return path, spec, pixels, lidar2img, expected
+    return path, load_package(path).spec, pixels, lidar2img, expected, output.getvalue()
+
+
+def test_the_export_command_writes_a_checked_package_and_no_onnx(built):
+    path, spec, *_, printed = built
+    assert f"float32 engine on cpu for images ({BATCH}, 6, 3, 64, 128) uint8" in printed
+    assert "package vs eager float32: vehicle_iou" in printed and "max_logit_difference" in printed
+    assert spec.images == (BATCH, 6, 3, 64, 128)
+    assert not list(path.parent.glob("*.onnx"))
 
 
 def test_the_package_reproduces_the_engine(built):
-    path, spec, pixels, lidar2img, expected = built
+    path, spec, pixels, lidar2img, expected, _ = built
     assert spec.images == tuple(pixels.shape) and spec.dtype == "float32" and spec.device == "cpu"
     outputs = load_package(path)(pixels, lidar2img)
     for name in ("segmentation", "offset", "centerness", "heights"):
@@ -61,7 +82,7 @@ print(json.dumps(sorted(name for name in sys.modules if name.startswith("polarbe
 
 
 def test_a_fresh_process_runs_the_package_without_the_model_code(built, tmp_path):
-    path, _, pixels, lidar2img, expected = built
+    path, _, pixels, lidar2img, expected, _ = built
     torch.save((pixels, lidar2img), tmp_path / "inputs.pt")
     result = subprocess.run(
         [sys.executable, "-c", FRESH_PROCESS, str(path), str(tmp_path / "inputs.pt"), str(tmp_path / "out.pt")],
@@ -95,12 +116,12 @@ def wrong_inputs(pixels, lidar2img):
 
 
 def test_inputs_the_package_cannot_take_are_refused_before_it_runs(built):
-    path, _, pixels, lidar2img, _ = built
+    path, _, pixels, lidar2img, *_ = built
     engine = load_package(path)
     for images, calibration, error, message in wrong_inputs(pixels, lidar2img):
         with pytest.raises(error, match="^" + message.replace("(", r"\(")):
             engine(images, calibration)
-    with pytest.raises(InputValueError, match=r"\(1, 6, 3, 64, 128\).*polarbev export --aoti --batch"):
+    with pytest.raises(InputValueError, match=rf"\({BATCH}, 6, 3, 64, 128\).*polarbev export --aoti --batch"):
         engine(pixels[:, :, :, :-1], lidar2img)
 
 
@@ -132,7 +153,7 @@ def test_a_spec_of_another_format_or_unreadable_is_refused(built, tmp_path):
 
 
 def test_a_package_name_must_end_in_pt2_and_a_failed_build_writes_nothing(built, tmp_path, monkeypatch):
-    _, _, pixels, lidar2img, _ = built
+    _, _, pixels, lidar2img, *_ = built
     model = PolarBEV(preset("tiny")).eval()
     with pytest.raises(InputValueError, match=r"must end in \.pt2"):
         package_engine(model, pixels, lidar2img, tmp_path / "engine.onnx")
@@ -149,19 +170,6 @@ def test_a_package_name_must_end_in_pt2_and_a_failed_build_writes_nothing(built,
         package_engine(model, pixels, lidar2img, target)
     assert target.read_bytes() == b"the previous package"
     assert sorted(item.name for item in tmp_path.iterdir()) == ["kept.pt2"]
-
-
-def test_the_export_command_writes_a_checked_package_and_no_onnx(tmp_path, capsys, monkeypatch):
-    from polarbev.cli import main
-
-    monkeypatch.chdir(tmp_path)
-    target = tmp_path / "engine.pt2"
-    assert main(["export", "--preset", "tiny", "--aoti", str(target), "--device", "cpu", "--batch", "2"]) == 0
-    printed = capsys.readouterr().out
-    assert "float32 engine on cpu for images (2, 6, 3, 64, 128) uint8" in printed
-    assert "package vs eager float32: vehicle_iou" in printed and "max_logit_difference" in printed
-    assert load_package(target).spec.images == (2, 6, 3, 64, 128)
-    assert not list(tmp_path.glob("*.onnx"))
 
 
 def test_the_deployment_bench_times_a_fresh_process_running_the_package(built, tmp_path):

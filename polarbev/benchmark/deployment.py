@@ -134,7 +134,7 @@ def restart_variant(
             seconds, report = process_seconds(PACKAGE_PROCESS, [str(shared.package)], environment)
             facts = {"polarbev_modules": report["modules"]}
         else:
-            environment["POLARBEV_CACHE"] = str(compile_cache(shared))
+            environment[runtime.CACHE_VARIABLE] = str(compile_cache(shared))
             code = COMPILE_PROCESS.format(preset=CASE.preset, iterations=CASE.iterations, batch=CASE.batch)
             seconds, report = process_seconds(code, [], environment)
             facts = {"optimize_s": report["ready"] - report["built"], "model_s": report["built"] - report["imported"]}

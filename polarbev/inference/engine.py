@@ -326,9 +326,9 @@ def optimize(
             (:func:`polarbev.inference.ring_conv_choice.choose_ring_conv_kernels`; a second or so;
             the rows are in ``engine.ring_conv_choices``). Off: every ring conv runs the kernel.
         compile_cache: with ``compile``, save the compile artefacts and ring-conv choices under the
-            cache root and reuse an earlier process's (:mod:`polarbev.inference.compile_cache`): a
-            second process builds the same engine in seconds instead of a minute. The log says
-            whether it compiles from scratch or reuses, and how long the build took.
+            cache root and reuse an earlier process's (:mod:`polarbev.inference.compile_cache`), so
+            that a second process's compile finds its graphs cached. The log says whether it compiles
+            from scratch or reuses, and how long the build took.
 
     The engine equals the eager model within the rounding of ``dtype``: in float32, logits within
     about 1e-4 of the eager model's (tested on CPU and GPU).
