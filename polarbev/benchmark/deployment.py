@@ -8,9 +8,10 @@
   (only polarbev's cache can serve it: a cache copied to another machine) and once with this
   process's (PyTorch's own caches warm too: a restart on the same machine); and the same with empty
   caches (cold start).
-- **Frame rate**: the compiled float16 engine and the float16 package, both fed uint8 frames from
-  pinned host memory (upload, normalisation and output copy timed), with the package's agreement
-  with the eager float32 model.
+- **Frame rate**: the compiled float16 engine and the float16 package of a random 224x480 model,
+  and the float16 engine and package of the shipped demo checkpoint on a rendered sample with
+  vehicles, all fed uint8 frames from pinned host memory (upload, normalisation and output copy
+  timed), with the package's agreement with the eager float32 model.
 
 The package is built once per source hash under the cache root (minutes; untimed).
 """
@@ -33,6 +34,7 @@ from polarbev.benchmark import end_to_end
 from polarbev.benchmark.registry import BenchCase, Context, Measured, Variant
 from polarbev.benchmark.timing import Timing, latency
 from polarbev.inference import agreement, load_package, package_engine
+from polarbev.model import PolarBEV
 from polarbev.sources import source_hash
 
 SUITE = "deployment"
@@ -40,7 +42,6 @@ SUITE = "deployment"
 CASE = end_to_end.Case("fast_224x480", 2, 1)
 """The deployed configuration: 224x480, T = 2, batch 1."""
 
-COMPILED = "engine fp16 compiled" + end_to_end.HOST_FRAMES
 PACKAGE = "AOTInductor package fp16" + end_to_end.HOST_FRAMES
 COLD = "optimize(compile=True), empty compile cache"
 WARM = "optimize(compile=True), second process"
@@ -92,17 +93,22 @@ class Workspace:
     package: Path
 
 
+def built_package(context: Context, name: str, model: PolarBEV, frames: tuple[torch.Tensor, torch.Tensor]) -> Path:
+    """The package ``name`` of ``model`` for the shape of ``frames`` (uint8 images, lidar2img) under
+    the cache root, built now (in the GPU's default float16) if the current sources have none."""
+    package = context.cache_root / "deployment" / f"{name}-{source_hash()}.pt2"
+    if not package.is_file():
+        package_engine(model, *frames, package)
+    return package
+
+
 def workspace(context: Context) -> Workspace:
-    """A fresh folder for this run's compile caches, and the package of the current sources
-    (built now if the cache root has none)."""
+    """A fresh folder for this run's compile caches, and the package of :data:`CASE`'s random model."""
     root = context.cache_root / "deployment" / f"run-{os.getpid()}-{time.time_ns()}"
     root.mkdir(parents=True)
-    package = context.cache_root / "deployment" / f"{CASE.preset}-T{CASE.iterations}-B{CASE.batch}-{source_hash()}.pt2"
-    if not package.is_file():
-        model = end_to_end.random_model(CASE, context.device)
-        images, lidar2img = end_to_end.host_frames(CASE.config, CASE.batch, pin=False, count=1)[0]
-        package_engine(model, images, lidar2img, package, dtype=torch.float16)
-    return Workspace(root, package)
+    frames = end_to_end.host_frames(CASE.config, CASE.batch, pin=False, count=1)[0]
+    name = f"{CASE.preset}-T{CASE.iterations}-B{CASE.batch}"
+    return Workspace(root, built_package(context, name, end_to_end.random_model(CASE, context.device), frames))
 
 
 def process_seconds(code: str, arguments: list[str], environment: dict[str, str]) -> tuple[float, dict]:
@@ -173,18 +179,28 @@ def cold_case() -> BenchCase:
 
 @dataclass(frozen=True)
 class FrameRateShared:
-    """The random model with its frames and eager outputs, and the package."""
+    """A model with its host frames and eager float32 outputs, and its package."""
 
     prepared: end_to_end.Prepared
     package: Path
 
 
 def prepare_frame_rate(context: Context) -> FrameRateShared:
+    """:data:`CASE`'s random model and its package."""
     return FrameRateShared(end_to_end.prepare_random(CASE, context.device), workspace(context).package)
 
 
-def measure_compiled(context: Context, shared: FrameRateShared) -> Measured:
-    return end_to_end.engine_variant("engine fp16 compiled", from_host_frames=True).measure(context, shared.prepared)
+def prepare_demo_checkpoint(context: Context) -> FrameRateShared:
+    """The shipped demo checkpoint on the demo's first validation sample (it has vehicles, so the
+    package's vehicle IoU is measured) and its package."""
+    prepared = end_to_end.prepare_demo_checkpoint(context)
+    return FrameRateShared(prepared, built_package(context, "demo-checkpoint", prepared.model, prepared.frames[0]))
+
+
+def engine_baseline(engine: str) -> Variant:
+    """The engine ``engine`` names (:func:`polarbev.benchmark.end_to_end.build_engine`) from the host frames."""
+    variant = end_to_end.engine_variant(engine, from_host_frames=True)
+    return Variant(variant.name, lambda context, shared: variant.measure(context, shared.prepared))
 
 
 def measure_package(context: Context, shared: FrameRateShared) -> Measured:
@@ -194,21 +210,27 @@ def measure_package(context: Context, shared: FrameRateShared) -> Measured:
     return Measured(latency(lambda index: engine(*frames[index % len(frames)]), context.device), facts)
 
 
-def frame_rate_case() -> BenchCase:
-    """The compiled engine against the package, both from uint8 pinned host frames."""
+def frame_rate_case(name: str, engine: str, setup: Callable[[Context], FrameRateShared]) -> BenchCase:
+    """The engine ``engine`` names against the package, both from uint8 pinned host frames."""
+    baseline = engine_baseline(engine)
     return BenchCase(
         SUITE,
-        f"{CASE.label} package",
-        (Variant(COMPILED, measure_compiled), Variant(PACKAGE, measure_package)),
+        name,
+        (baseline, Variant(PACKAGE, measure_package)),
         unit="FPS",
-        baselines=(COMPILED,),
+        baselines=(baseline.name,),
         headline=PACKAGE,
-        setup=prepare_frame_rate,
+        setup=setup,
     )
 
 
 def cases(quick: bool) -> list[BenchCase]:
-    """The suite's cases (all run under ``--quick``), in the order they must run: the frame-rate case
-    builds the package and compiles the engine, which the restart case's processes then find.
-    Building them builds nothing."""
-    return [frame_rate_case(), restart_case(), cold_case()]
+    """The suite's cases (all run under ``--quick``), in the order they must run: the first frame-rate
+    case builds the package and compiles the engine, which the restart case's processes then find;
+    the shipped checkpoint's case measures the package's vehicle IoU. Building them builds nothing."""
+    return [
+        frame_rate_case(f"{CASE.label} package", "engine fp16 compiled", prepare_frame_rate),
+        restart_case(),
+        frame_rate_case("shipped demo checkpoint, demo val sample B=1 package", "engine fp16", prepare_demo_checkpoint),
+        cold_case(),
+    ]
