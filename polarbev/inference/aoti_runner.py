@@ -124,9 +124,9 @@ class PackagedEngine:
         self.compiled, self.spec = _open(self.path)
         if self.spec.torch != torch.__version__:
             LOGGER.warning("%s was built with PyTorch %s, this is %s", self.path, self.spec.torch, torch.__version__)
-        if self.spec.device == "cuda" and not torch.cuda.is_available():
-            raise InputValueError(f"{self.path} runs on a CUDA GPU and this process has none")
         on_cuda = self.spec.device == "cuda"
+        if on_cuda and not torch.cuda.is_available():
+            raise InputValueError(f"{self.path} runs on a CUDA GPU and this process has none")
         self.device = torch.device("cuda", torch.cuda.current_device()) if on_cuda else torch.device(self.spec.device)
         self.cuda_graph = self.device.type == "cuda" if cuda_graph is None else cuda_graph
         if self.cuda_graph and self.device.type != "cuda":

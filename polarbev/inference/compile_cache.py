@@ -19,12 +19,11 @@ the engine compiles from scratch; the cache never changes what the engine comput
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import hashlib
 import json
 import logging
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -51,13 +50,6 @@ def _triton_version() -> str | None:
 def compile_tag() -> str:
     """The ``cache_key_tag`` of polarbev's compiles: the package's source hash."""
     return f"polarbev-{source_hash()}"
-
-
-@contextlib.contextmanager
-def tagged_compiles() -> Iterator[None]:
-    """Inside the block, every compile's cache keys include :func:`compile_tag`."""
-    with torch.compiler.config.patch(cache_key_tag=compile_tag()):
-        yield
 
 
 @dataclass(frozen=True)
@@ -128,10 +120,12 @@ class CompileCache:
 
 
 def tagged(function: Callable) -> Callable:
-    """``function`` run inside :func:`tagged_compiles` (so its compiles, first and later, carry the tag)."""
+    """``function`` with every compile it makes, first and later, keyed by :func:`compile_tag`
+    (taken once, here: hashing the sources on every call would read them all from disk)."""
+    tag = compile_tag()
 
     def run(*args: object) -> object:
-        with tagged_compiles():
+        with torch.compiler.config.patch(cache_key_tag=tag):
             return function(*args)
 
     return run
